@@ -1,0 +1,26 @@
+"""Environments re-written in jax.numpy, and their registry (name -> class)."""
+from __future__ import annotations
+
+from envs.base import Env, Rollout, evaluate, render_frames, sample_indices
+from envs.hardmaze import HardMaze
+
+ENVIRONMENTS = {HardMaze.name: HardMaze}
+
+
+def make_env(name: str, **params) -> Env:
+    """An environment by registry name, with optional parameter overrides (e.g. episode_length)."""
+    if name not in ENVIRONMENTS:
+        raise ValueError(f"unknown environment {name!r}; valid: {', '.join(sorted(ENVIRONMENTS))}")
+    cls = ENVIRONMENTS[name]
+    import dataclasses
+
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key in params:
+        if key not in fields:
+            raise ValueError(
+                f"unknown parameter env.{key} for {name}; valid: {', '.join('env.' + k for k in sorted(fields))}"
+            )
+    return cls(**params)
+
+
+__all__ = ["ENVIRONMENTS", "Env", "HardMaze", "Rollout", "evaluate", "make_env", "render_frames", "sample_indices"]

@@ -1,0 +1,60 @@
+"""Policies decoded from flat genomes.
+
+The thesis' controller is a small fully connected network with one scalar bias per layer (not one
+per neuron) and the activation 2*sigmoid(x) - 1 on every layer, the output included. The genome
+layout is that of the authors' implementation: for each layer its weight matrix (inputs x
+outputs, row-major) followed by its bias. A controller is a pair of pure functions: `decode` once
+per rollout, `__call__` once per time step.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax.numpy as jnp
+
+
+def squash(x):
+    """2*sigmoid(x) - 1, computed as the identical and cheaper tanh(x / 2)."""
+    return jnp.tanh(0.5 * x)
+
+
+@dataclasses.dataclass(frozen=True)
+class MLPController:
+    """Fully connected network with layer sizes (inputs, hidden..., outputs)."""
+
+    layer_sizes: tuple[int, ...]
+
+    def __post_init__(self):
+        if len(self.layer_sizes) < 2 or any(int(s) < 1 for s in self.layer_sizes):
+            raise ValueError(f"layer_sizes={self.layer_sizes}: need at least two sizes >= 1")
+
+    @property
+    def genome_size(self) -> int:
+        s = self.layer_sizes
+        return sum(a * b + 1 for a, b in zip(s[:-1], s[1:]))
+
+    @property
+    def input_size(self) -> int:
+        return self.layer_sizes[0]
+
+    @property
+    def output_size(self) -> int:
+        return self.layer_sizes[-1]
+
+    def decode(self, genome) -> list[tuple[Any, Any]]:
+        """[(weights (in, out), scalar bias), ...] from a flat genome."""
+        params, i = [], 0
+        for a, b in zip(self.layer_sizes[:-1], self.layer_sizes[1:]):
+            w = genome[i : i + a * b].reshape(a, b)
+            params.append((w, genome[i + a * b]))
+            i += a * b + 1
+        return params
+
+    def __call__(self, params, obs, t=None):
+        x = obs
+        for w, b in params:
+            # Broadcast-multiply-and-sum rather than a matmul: under vmap over genomes a matmul
+            # becomes thousands of tiny batched GEMMs, while this stays one fused loop.
+            x = squash((x[:, None] * w).sum(0) + b)
+        return x

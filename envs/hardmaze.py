@@ -1,0 +1,115 @@
+"""HardMaze: Lehman & Stanley's hard maze in fastsim, re-written in jax.numpy.
+
+A 600x600 world (y down) whose walls are thick segments fitted to the original `maze_hard.pbm`
+(200x200 px, 3 units per pixel); the fitted map matches the bitmap with IoU 0.98 (tested). The
+robot (radius 10) starts at (60, 450) heading 45 degrees and is driven by a 5-5-5-2 network
+(genome 63) reading 3 lasers (+45, 0, -45 degrees, range 100) and 2 bumpers. Each episode lasts
+2000 steps; the reward areas at (60, 60) and (100, 200), radius 50, pay (R - d) / R at the final
+step only. The ground-truth descriptor is the final position / 600.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import ClassVar
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import fastsim, render2d
+from envs.base import area_reward
+from envs.controllers import MLPController
+from envs.geometry import Walls, border_walls, walls_from_segments
+
+WORLD_SIZE = 600.0
+BORDER = 9.0  # the bitmap's 3-px frame
+# Thick segments (x1, y1, x2, y2, half width) in world units, fitted to maze_hard.pbm by
+# maximising the IoU of their rasterisation with the bitmap.
+MAZE_WALLS = np.array(
+    [
+        (8.5, 135.5, 216.7, 149.1, 9.1),
+        (175.6, 137.5, 175.4, 458.5, 8.1),
+        (177.0, 306.7, 462.4, 466.2, 6.9),
+        (323.8, 473.4, 220.7, 592.8, 7.4),
+        (7.9, 219.5, 106.9, 347.6, 8.0),
+        (258.8, 257.8, 592.0, 431.7, 6.8),
+        (399.1, 79.0, 136.0, 157.7, 8.3),
+    ],
+    np.float32,
+)
+
+
+def maze_walls() -> Walls:
+    return border_walls(WORLD_SIZE, BORDER) + walls_from_segments(MAZE_WALLS[:, :4], MAZE_WALLS[:, 4])
+
+
+@flax.struct.dataclass
+class MazeState:
+    pose: fastsim.Pose
+    lasers: jax.Array  # (3,) readings at the current pose
+    bumpers: jax.Array  # (2,) left, right, from the last attempted move
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class HardMaze:
+    name: ClassVar[str] = "hardmaze"
+    episode_length: int = 2000
+    start: tuple[float, float, float] = (60.0, 450.0, 45.0)  # x, y, heading in degrees
+
+    robot: ClassVar[fastsim.Robot] = fastsim.Robot()
+    controller: ClassVar[MLPController] = MLPController((5, 5, 5, 2))
+    descriptor_low: ClassVar[tuple[float, float]] = (0.0, 0.0)
+    descriptor_high: ClassVar[tuple[float, float]] = (1.0, 1.0)
+    reward_centers: ClassVar[np.ndarray] = np.array([[60.0, 60.0], [100.0, 200.0]], np.float32)
+    reward_radii: ClassVar[np.ndarray] = np.array([50.0, 50.0], np.float32)
+    render_state_size: ClassVar[int] = 2
+    can_terminate: ClassVar[bool] = False
+    y_down: ClassVar[bool] = True  # image rows grow with the descriptor's y
+    world_size: ClassVar[float] = WORLD_SIZE
+    #: Drawn larger than the body (radius 10 = one pixel at 64x64) so that it stays visible.
+    render_robot_radius: ClassVar[float] = 15.0
+
+    def __post_init__(self):
+        if int(self.episode_length) < 1:
+            raise ValueError(f"episode_length={self.episode_length}: must be >= 1")
+        object.__setattr__(self, "walls", maze_walls())
+        object.__setattr__(self, "_background", self.background_image(64))
+        object.__setattr__(self, "_grid", render2d.pixel_centers((0.0, 0.0), (WORLD_SIZE, WORLD_SIZE)))
+
+    def background_image(self, size: int = 600) -> np.ndarray:
+        """The static scene (size, size, 3) for plots; row 0 is y = 0 (y points down)."""
+        disks = [(tuple(c), float(r), render2d.RED) for c, r in zip(self.reward_centers, self.reward_radii)]
+        return render2d.static_background(self.walls, WORLD_SIZE, disks, size=size, supersample=4 if size <= 128 else 2)
+
+    def reset(self) -> MazeState:
+        x, y, heading = self.start
+        pose = fastsim.Pose(jnp.float32(x), jnp.float32(y), jnp.deg2rad(jnp.float32(heading)))
+        return MazeState(pose, fastsim.lasers(self.robot, self.walls, pose), jnp.zeros(2, jnp.float32))
+
+    def step(self, state: MazeState, action, t=None) -> MazeState:
+        pose, bumpers = fastsim.move(self.robot, self.walls, state.pose, action)
+        return MazeState(pose, fastsim.lasers(self.robot, self.walls, pose), bumpers)
+
+    def observe(self, state: MazeState):
+        return jnp.concatenate([state.lasers, state.bumpers])
+
+    def done(self, state: MazeState):
+        return jnp.bool_(False)
+
+    def position(self, state: MazeState):
+        return jnp.stack([state.pose.x, state.pose.y])
+
+    def descriptor(self, state: MazeState):
+        return self.position(state) / WORLD_SIZE
+
+    def reward(self, state: MazeState):
+        return area_reward(self.position(state), self.reward_centers, self.reward_radii)
+
+    def render_state(self, state: MazeState):
+        return self.position(state)
+
+    def render(self, render_state):
+        pixel = WORLD_SIZE / self._background.shape[0]
+        robot = render2d.disk(self._grid, render_state[:2], self.render_robot_radius, pixel)
+        return render2d.paint(jnp.asarray(self._background), robot, render2d.BLUE)

@@ -1,0 +1,88 @@
+"""Command line: `qdjax run ALGO ENV --budget N --seeds S --out DIR [--set key=value ...]` and
+`qdjax list`. Settings prefixed `env.` go to the environment (e.g. --set env.episode_length=500).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+import envs
+from qdjax import algorithms
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="qdjax", description="Quality-diversity search for sparse rewards, in JAX.")
+    sub = p.add_subparsers(dest="command", required=True)
+    sub.add_parser("list", help="list algorithms and environments")
+    r = sub.add_parser("run", help="run an algorithm on an environment for several seeds")
+    r.add_argument("algo", help="algorithm name (see `qdjax list`)")
+    r.add_argument("env", help="environment name (see `qdjax list`)")
+    r.add_argument("--budget", type=int, required=True, help="evaluations per seed")
+    r.add_argument("--seeds", type=int, default=1, help="number of seeds, run together in one call (default 1)")
+    r.add_argument("--first-seed", type=int, default=0, help="seeds are first-seed .. first-seed+seeds-1")
+    r.add_argument("--out", required=True, help="run folder (must be empty unless --overwrite or --resume)")
+    r.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a setting of the algorithm, or of the environment with env.KEY")
+    r.add_argument("--overwrite", action="store_true", help="replace the results in a non-empty --out")
+    r.add_argument("--resume", action="store_true", help="continue from --out's checkpoint")
+    r.add_argument("--chunk", type=int, default=None, help="steps per compiled chunk (default: about 2%% of the run)")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    return p
+
+
+def _list() -> None:
+    print("algorithms:")
+    for name in algorithms.names():
+        print(f"  {name:<10} {algorithms.REGISTRY[name].summary}")
+    for alias, target in algorithms.ALIASES.items():
+        print(f"  {alias:<10} alias of {target}")
+    print("environments:")
+    for name, cls in sorted(envs.ENVIRONMENTS.items()):
+        doc = (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else ""
+        print(f"  {name:<10} {doc}")
+
+
+def _split_settings(algo: str, env_name: str, items: list[str]):
+    env_items = [i[len("env."):] for i in items if i.startswith("env.")]
+    algo_items = [i for i in items if not i.startswith("env.")]
+    if env_name not in envs.ENVIRONMENTS:
+        raise ValueError(f"unknown environment {env_name!r}; valid: {', '.join(sorted(envs.ENVIRONMENTS))}")
+    from qdjax.config import parse_overrides
+
+    env_params = parse_overrides(envs.ENVIRONMENTS[env_name], env_items, prefix="env.")
+    return algorithms.parse_settings(algo, algo_items), env_params
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.command == "list":
+        _list()
+        return 0
+    try:
+        algorithms.resolve(args.algo)
+        settings, env_params = _split_settings(args.algo, args.env, args.settings)
+        if args.seeds < 1:
+            raise ValueError(f"--seeds={args.seeds} is invalid: must be >= 1")
+        if args.chunk is not None and args.chunk < 1:
+            raise ValueError(f"--chunk={args.chunk} is invalid: must be >= 1")
+        from qdjax.run import run_to_dir
+
+        summary = run_to_dir(
+            args.algo, args.env, args.budget, range(args.first_seed, args.first_seed + args.seeds), args.out,
+            settings=settings, env_params=env_params, overwrite=args.overwrite, resume=args.resume,
+            progress=not args.no_progress, chunk_steps=args.chunk, plots=not args.no_plots,
+        )
+    except ValueError as e:
+        print(f"qdjax: error: {e}", file=sys.stderr)
+        return 2
+    cov = ", ".join(f"{c:.2f}" for c in summary["coverage"])
+    print(f"{summary['algo']} on {summary['env']}: coverage {cov} % (seeds {summary['seeds']}); "
+          f"{sum(summary['evaluations'])} evaluations in {summary['wall_seconds']:.1f} s "
+          f"({summary['evals_per_second']:.0f}/s on {summary['device']})")
+    print(f"results in {args.out}/ (summary.json, metrics.csv, archive.png, coverage.png, archives as npz)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

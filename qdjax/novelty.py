@@ -1,0 +1,36 @@
+"""Novelty: mean Euclidean distance to the k nearest neighbours in a masked reference set.
+
+As in the authors' implementation, the queries are usually members of the reference set; the
+nearest reference (the query itself, or a twin with the same descriptor) is then skipped, so
+novelty is the mean of the 2nd ... (k+1)-th smallest distances. Padding entries of the reference
+set (mask False) are never neighbours. With fewer valid neighbours than k, the mean is over those
+that exist, as numpy's slicing does in the original.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def pairwise_distances(a, b):
+    """Euclidean distances (Q, R) between rows of a (Q, D) and b (R, D)."""
+    if a.shape[-1] <= 16:
+        # Direct differences: exact, and cheap for low-dimensional descriptors.
+        return jnp.sqrt(jnp.square(a[:, None, :] - b[None, :, :]).sum(-1))
+    # |a|^2 + |b|^2 - 2 a.b avoids a (Q, R, D) temporary; full float32 precision for the dot
+    # (GPUs would otherwise use TF32, whose error exceeds small distances).
+    ab = jnp.dot(a, b.T, precision=jax.lax.Precision.HIGHEST)
+    sq = (a * a).sum(-1)[:, None] + (b * b).sum(-1)[None, :] - 2.0 * ab
+    return jnp.sqrt(jnp.maximum(sq, 0.0))
+
+
+def knn_novelty(queries, reference, reference_mask, k: int, queries_in_reference: bool = True):
+    """Novelty (Q,) of each query against the valid rows of `reference`."""
+    d = pairwise_distances(queries, reference)
+    d = jnp.where(reference_mask[None, :], d, jnp.inf)
+    skip = 1 if queries_in_reference else 0
+    n = min(k + skip, reference.shape[0])
+    nearest = -jax.lax.top_k(-d, n)[0][:, skip:]  # ascending
+    valid = jnp.isfinite(nearest)
+    total = jnp.where(valid, nearest, 0.0).sum(-1)
+    return total / jnp.maximum(valid.sum(-1), 1)

@@ -1,0 +1,257 @@
+"""Novelty Search and its baselines (PNS, RNS, NS_multi, RS) as one configurable search.
+
+A generation: every parent of the population (M = 100) gets m = 2 mutated offspring; the
+offspring are evaluated; the novelty of parents and offspring is measured against parents,
+offspring and the novelty archive (k = 15); N_Q = 5 offspring join the archive (chosen at random,
+or the most novel); the M most novel of parents and offspring survive ((mu + lambda)
+truncation). Random search instead draws a fresh population each generation and archives 5 of
+it at random. `init` evaluates the initial population; `step` runs one generation. The budget is
+exact: the last generation evaluates only what is left, the rest of it is masked out.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.base import evaluate
+from qdjax import archive as archive_lib
+from qdjax import descriptors, genome, grid, novelty
+from qdjax.config import check_choice, check_int, fail
+
+
+@dataclasses.dataclass(frozen=True)
+class NSConfig:
+    budget: int
+    pop_size: int = 100  # M
+    offspring_per_parent: int = 2  # m
+    k: int = 15  # nearest neighbours for novelty
+    archive_per_gen: int = 5  # N_Q
+    archive_policy: str = "random"  # "random" (SERENE/STAX) or "best" (TAXONS ICRA)
+    search: str = "novelty"  # "novelty", or "random" for random search (RS)
+    descriptor: str = "ground_truth"  # see qdjax.descriptors
+    n_points: int = 5  # samples along the trajectory for descriptor="multi_point"
+    random_dim: int = 10  # RNS descriptor size
+    sigma: float = 0.05  # mutation std (SERENE/STAX text: 0.5)
+    gene_prob: float = 1.0  # per-gene mutation probability (TAXONS: 0.2)
+    agent_prob: float = 1.0  # per-genome mutation probability (TAXONS: 0.9)
+    genome_low: float = genome.DEFAULT_BOUNDS[0]
+    genome_high: float = genome.DEFAULT_BOUNDS[1]
+
+    @property
+    def offspring_size(self) -> int:
+        """Evaluations per generation (lambda)."""
+        return self.pop_size if self.search == "random" else self.pop_size * self.offspring_per_parent
+
+    @property
+    def n_generations(self) -> int:
+        return math.ceil((self.budget - self.pop_size) / self.offspring_size)
+
+    @property
+    def archive_capacity(self) -> int:
+        return self.archive_per_gen * self.n_generations
+
+    def validate(self) -> "NSConfig":
+        check_int("pop_size", self.pop_size, 1)
+        check_int("offspring_per_parent", self.offspring_per_parent, 1)
+        check_choice("search", self.search, ("novelty", "random"))
+        check_choice("descriptor", self.descriptor, descriptors.DESCRIPTOR_SPACES)
+        check_choice("archive_policy", self.archive_policy, ("random", "best"))
+        check_int("budget", self.budget, 1)
+        one_generation = self.pop_size + self.offspring_size
+        if self.budget < one_generation:
+            fail("budget", self.budget, f"must cover the initial population and one generation (>= {one_generation})")
+        check_int("archive_per_gen", self.archive_per_gen, 1)
+        if self.archive_per_gen > self.offspring_size:
+            fail("archive_per_gen", self.archive_per_gen, f"must be <= the offspring per generation ({self.offspring_size})")
+        check_int("k", self.k, 1)
+        reference = self.pop_size + self.offspring_size
+        if self.search == "novelty" and self.k >= reference:
+            fail("k", self.k, f"must be < the smallest reference set, population + offspring = {reference}")
+        check_int("n_points", self.n_points, 1)
+        check_int("random_dim", self.random_dim, 1)
+        if not (isinstance(self.sigma, (int, float)) and self.sigma > 0 and math.isfinite(self.sigma)):
+            fail("sigma", self.sigma, "must be a finite number > 0")
+        for name in ("gene_prob", "agent_prob"):
+            p = getattr(self, name)
+            if not (isinstance(p, (int, float)) and 0.0 < p <= 1.0):
+                fail(name, p, "must be a probability in (0, 1]")
+        if not self.genome_low < self.genome_high:
+            fail("genome_low", self.genome_low, f"must be < genome_high ({self.genome_high})")
+        return self
+
+
+@flax.struct.dataclass
+class Individuals:
+    """A batch of evaluated genomes (leading axis n)."""
+
+    genome: jax.Array  # (n, genome_size)
+    descriptor: jax.Array  # (n, d) in the search's descriptor space
+    point: jax.Array  # (n, D) ground-truth descriptor of the final state
+    reward: jax.Array  # (n,)
+    area: jax.Array  # (n,) reward area, -1 for none
+
+
+@flax.struct.dataclass
+class Progress:
+    """Counters every search keeps: exploration coverage, rewards found, evaluations spent."""
+
+    coverage_grid: jax.Array  # (bins**D,) cells reached by the final points of evaluations
+    max_reward: jax.Array  # (A,) best reward seen in each reward area (0 if none)
+    rewarded: jax.Array  # (A,) evaluations that earned a reward in each area
+    evaluations: jax.Array
+
+    def record(self, env, batch: Individuals, mask) -> "Progress":
+        n_areas = len(env.reward_radii)
+        in_area = (batch.area[:, None] == jnp.arange(n_areas)[None, :]) & mask[:, None]
+        best = jnp.max(jnp.where(in_area, batch.reward[:, None], 0.0), axis=0)
+        return Progress(
+            coverage_grid=grid.mark(self.coverage_grid, batch.point, mask, env.descriptor_low, env.descriptor_high),
+            max_reward=jnp.maximum(self.max_reward, best),
+            rewarded=self.rewarded + in_area.sum(0, dtype=jnp.int32),
+            evaluations=self.evaluations + mask.sum(dtype=jnp.int32),
+        )
+
+
+def empty_progress(env) -> Progress:
+    n_areas = len(env.reward_radii)
+    return Progress(
+        coverage_grid=grid.empty_grid(len(env.descriptor_low)),
+        max_reward=jnp.zeros((n_areas,), jnp.float32),
+        rewarded=jnp.zeros((n_areas,), jnp.int32),
+        evaluations=jnp.int32(0),
+    )
+
+
+@flax.struct.dataclass
+class NSState:
+    key: jax.Array
+    population: Individuals
+    novelty: jax.Array  # (M,) novelty of the population when it was selected
+    archive: archive_lib.Archive  # of Individuals
+    progress: Progress
+    generation: jax.Array
+
+
+@flax.struct.dataclass
+class Metrics:
+    evaluations: jax.Array
+    coverage: jax.Array  # % of the grid reached by exploration evaluations
+    archive_size: jax.Array
+    mean_novelty: jax.Array
+    max_reward: jax.Array  # (A,)
+    rewarded: jax.Array  # (A,)
+
+
+def take(batch, idx):
+    return jax.tree.map(lambda x: x[idx], batch)
+
+
+def concat(a, b):
+    return jax.tree.map(lambda x, y: jnp.concatenate([x, y]), a, b)
+
+
+def top_indices(scores, mask, n: int):
+    """Indices of the n best masked-in scores (masked-out entries last), and whether each is valid."""
+    idx = jax.lax.top_k(jnp.where(mask, scores, -jnp.inf), n)[1]
+    return idx, mask[idx]
+
+
+class NoveltySearch:
+    """init(key) -> NSState and step(NSState) -> (NSState, Metrics) for one NSConfig and env."""
+
+    def __init__(self, env, config: NSConfig):
+        self.env = env
+        self.config = config.validate()
+        self.descriptor_size = descriptors.descriptor_size(config.descriptor, env, config.n_points, config.random_dim)
+        self.n_samples = descriptors.n_samples(config.descriptor, config.n_points)
+
+    @property
+    def n_steps(self) -> int:
+        return self.config.n_generations
+
+    def evaluate(self, key, genomes) -> Individuals:
+        c = self.config
+        rollout = evaluate(self.env, genomes, n_samples=self.n_samples)
+        return Individuals(
+            genome=genomes,
+            descriptor=descriptors.describe(c.descriptor, key, rollout, genomes, c.random_dim),
+            point=rollout.descriptor,
+            reward=rollout.reward,
+            area=rollout.area,
+        )
+
+    def _random_genomes(self, key, n: int):
+        return genome.random_genomes(key, n, self.env.controller.genome_size, (self.config.genome_low, self.config.genome_high))
+
+    def init(self, key) -> NSState:
+        c = self.config
+        key, k_genomes, k_desc = jax.random.split(key, 3)
+        population = self.evaluate(k_desc, self._random_genomes(k_genomes, c.pop_size))
+        example = take(population, 0)
+        return NSState(
+            key=key,
+            population=population,
+            novelty=jnp.zeros((c.pop_size,), jnp.float32),
+            archive=archive_lib.empty_archive(example, c.archive_capacity),
+            progress=empty_progress(self.env).record(self.env, population, jnp.ones((c.pop_size,), bool)),
+            generation=jnp.int32(0),
+        )
+
+    def step(self, state: NSState) -> tuple[NSState, Metrics]:
+        c = self.config
+        key, k_gen, k_desc, k_arch = jax.random.split(state.key, 4)
+        lam = c.offspring_size
+        remaining = c.budget - state.progress.evaluations
+        valid = jnp.arange(lam) < remaining
+
+        if c.search == "random":
+            offspring = self.evaluate(k_desc, self._random_genomes(k_gen, lam))
+            chosen, chosen_ok = top_indices(jax.random.uniform(k_arch, (lam,)), valid, c.archive_per_gen)
+            population, pop_novelty = offspring, jnp.zeros((c.pop_size,), jnp.float32)
+        else:
+            parents = jnp.repeat(state.population.genome, c.offspring_per_parent, axis=0)
+            children = genome.mutate(k_gen, parents, c.sigma, c.gene_prob, c.agent_prob, (c.genome_low, c.genome_high))
+            offspring = self.evaluate(k_desc, children)
+            candidates = concat(state.population, offspring)
+            cand_mask = jnp.concatenate([jnp.ones((c.pop_size,), bool), valid])
+            reference = jnp.concatenate([candidates.descriptor, state.archive.data.descriptor])
+            ref_mask = jnp.concatenate([cand_mask, state.archive.mask])
+            nov = novelty.knn_novelty(candidates.descriptor, reference, ref_mask, c.k)
+            if c.archive_policy == "random":
+                arch_scores = jax.random.uniform(k_arch, (lam,))
+            else:
+                arch_scores = nov[c.pop_size :]
+            chosen, chosen_ok = top_indices(arch_scores, valid, c.archive_per_gen)
+            survivors, _ = top_indices(nov, cand_mask, c.pop_size)
+            population, pop_novelty = take(candidates, survivors), nov[survivors]
+
+        new_state = NSState(
+            key=key,
+            population=population,
+            novelty=pop_novelty,
+            archive=archive_lib.add(state.archive, take(offspring, chosen), chosen_ok),
+            progress=state.progress.record(self.env, offspring, valid),
+            generation=state.generation + 1,
+        )
+        return new_state, self.metrics(new_state)
+
+    def metrics(self, state: NSState) -> Metrics:
+        p = state.progress
+        return Metrics(
+            evaluations=p.evaluations,
+            coverage=grid.coverage(p.coverage_grid),
+            archive_size=state.archive.count,
+            mean_novelty=state.novelty.mean(),
+            max_reward=p.max_reward,
+            rewarded=p.rewarded,
+        )
+
+    def archives(self, state: NSState) -> dict[str, Any]:
+        """Named archives to save: {name: Archive of Individuals}."""
+        return {"archive": state.archive}

@@ -1,0 +1,91 @@
+"""PNG plots of a run: the final archives over the environment and coverage against evaluations.
+
+matplotlib runs headless (Agg); figures are written atomically like every other result file.
+"""
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+
+from qdjax import io as qio
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    qio.write_bytes(path, buf.getvalue())
+
+
+def draw_background(ax, env) -> None:
+    """The static scene in descriptor coordinates, when the environment can draw one."""
+    lo, hi = env.descriptor_low, env.descriptor_high
+    if hasattr(env, "background_image"):
+        y_down = getattr(env, "y_down", False)
+        extent = (lo[0], hi[0], hi[1], lo[1]) if y_down else (lo[0], hi[0], lo[1], hi[1])
+        ax.imshow(env.background_image(), extent=extent, origin="upper", interpolation="nearest")
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim((hi[1], lo[1]) if getattr(env, "y_down", False) else (lo[1], hi[1]))
+    ax.set_aspect("equal")
+
+
+def archive_figure(env, archives: dict[str, list[dict]], seeds, title: str, max_panels: int = 6):
+    """One panel per seed: the final ground-truth points of each named archive."""
+    plt = _pyplot()
+    n = min(len(seeds), max_panels)
+    fig, axes = plt.subplots(1, n, figsize=(3.6 * n, 3.8), squeeze=False)
+    colors = ["tab:blue", "tab:orange", "tab:green", "tab:purple"]
+    for i in range(n):
+        ax = axes[0, i]
+        draw_background(ax, env)
+        for (name, per_seed), color in zip(archives.items(), colors):
+            pts = per_seed[i]["point"]
+            ax.scatter(pts[:, 0], pts[:, 1], s=4, c=color, label=f"{name} ({len(pts)})", alpha=0.8, linewidths=0)
+        ax.set_title(f"seed {seeds[i]}", fontsize=9)
+        ax.legend(loc="lower right", fontsize=7, markerscale=2)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def coverage_figure(history_arrays: dict[str, np.ndarray], seeds, title: str):
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ev, cov = history_arrays["evaluations"], history_arrays["coverage"]
+    for i, seed in enumerate(seeds):
+        ax.plot(ev[i], cov[i], lw=0.8, alpha=0.5, label=f"seed {seed}" if len(seeds) <= 5 else None)
+    mean, std = cov.mean(0), cov.std(0)
+    ax.plot(ev[0], mean, color="k", lw=1.8, label="mean")
+    ax.fill_between(ev[0], mean - std, mean + std, color="k", alpha=0.12)
+    ax.set_xlabel("evaluations")
+    ax.set_ylabel("coverage (%)")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return fig
+
+
+def write_run_plots(out: Path, env, config: dict, history, archives: dict[str, list[dict]]) -> list[str]:
+    plt = _pyplot()
+    title = f"{config['algo']} on {config['env']}, budget {config['budget']}"
+    written = []
+    fig = archive_figure(env, archives, config["seeds"], title)
+    _save(fig, out / "archive.png")
+    plt.close(fig)
+    written.append("archive.png")
+    fig = coverage_figure(history.arrays, config["seeds"], title)
+    _save(fig, out / "coverage.png")
+    plt.close(fig)
+    written.append("coverage.png")
+    return written

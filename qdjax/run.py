@@ -1,0 +1,261 @@
+"""The host-side driver: runs an algorithm for many seeds at once and writes a run folder.
+
+The search itself is compiled once: `vmap` over seeds of a `lax.scan` over a chunk of steps. The
+host only loops over chunks, to update the progress bar, collect metrics and checkpoint. A run
+folder holds config.json (written first), metrics.csv, one archive npz per seed, PNG plots,
+checkpoint.npz (for --resume) and, written last, summary.json: a folder without a summary is an
+unfinished run.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from qdjax import algorithms
+from qdjax import io as qio
+from qdjax.progress import ProgressBar
+
+CHECKPOINT = "checkpoint.npz"
+
+
+def device_name() -> str:
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', '')}".rstrip(":")
+
+
+@dataclasses.dataclass
+class History:
+    """Per-seed metrics after init (step 0) and after every step: {name: (S, steps + 1, ...)}."""
+
+    arrays: dict[str, np.ndarray]
+
+    @classmethod
+    def from_metrics(cls, metrics) -> "History":
+        return cls({k: np.asarray(v)[:, None] for k, v in dataclasses.asdict(metrics).items()})
+
+    def extend(self, metrics, n: int) -> None:
+        for k, v in dataclasses.asdict(metrics).items():
+            self.arrays[k] = np.concatenate([self.arrays[k], np.asarray(v)[:, :n]], axis=1)
+
+    @property
+    def steps(self) -> int:
+        return next(iter(self.arrays.values())).shape[1] - 1
+
+    def final(self, name: str) -> np.ndarray:
+        return self.arrays[name][:, -1]
+
+
+class Runner:
+    """Compiled init / chunk functions for one algorithm over a fixed set of seeds."""
+
+    def __init__(self, algo, seeds: Sequence[int], chunk_steps: int | None = None):
+        self.algo, self.seeds = algo, [int(s) for s in seeds]
+        n = algo.n_steps
+        self.chunk_steps = int(chunk_steps or max(1, min(n, math.ceil(n / 50))))
+        self.compile_seconds = 0.0
+
+        def chunk(state, n_active):
+            def body(s, i):
+                # The predicate is the same for every seed (unbatched), so this stays a real
+                # branch under vmap: steps past the end of the run cost nothing.
+                return jax.lax.cond(i < n_active, algo.step, lambda s: (s, algo.metrics(s)), s)
+
+            return jax.lax.scan(body, state, jnp.arange(self.chunk_steps))
+
+        self._init = jax.jit(jax.vmap(algo.init))
+        self._metrics = jax.jit(jax.vmap(algo.metrics))
+        self._chunk = jax.jit(jax.vmap(chunk, in_axes=(0, None)), donate_argnums=0)
+        self._compiled = None
+
+    def keys(self):
+        return jax.vmap(jax.random.key)(jnp.asarray(self.seeds, jnp.uint32))
+
+    def init(self):
+        state = self._init(self.keys())
+        return state, History.from_metrics(self._metrics(state))
+
+    def _compile(self, state):
+        if self._compiled is None:
+            t = time.perf_counter()
+            self._compiled = self._chunk.lower(state, jnp.int32(0)).compile()
+            self.compile_seconds += time.perf_counter() - t
+        return self._compiled
+
+    def advance(self, state, history: History, progress: ProgressBar | None = None, on_chunk=None):
+        """Run the remaining steps; `on_chunk(state, history)` is called after each chunk."""
+        compiled = self._compile(state)
+        while history.steps < self.algo.n_steps:
+            n = min(self.chunk_steps, self.algo.n_steps - history.steps)
+            state, metrics = compiled(state, jnp.int32(n))
+            metrics = jax.tree.map(np.asarray, metrics)
+            history.extend(metrics, n)
+            if progress is not None:
+                cov = history.final("coverage")
+                progress.update(int(history.final("evaluations").min()), f"coverage {cov.mean():5.1f}%")
+            if on_chunk is not None:
+                on_chunk(state, history)
+        return state, history
+
+
+def run_search(algo, seeds: Sequence[int], chunk_steps: int | None = None, progress: bool = False):
+    """Run `algo` to its budget for every seed; returns (final states, History, Runner)."""
+    runner = Runner(algo, seeds, chunk_steps)
+    state, history = runner.init()
+    bar = ProgressBar(algo.config.budget, f"{len(runner.seeds)} seed(s)", enabled=progress)
+    state, history = runner.advance(state, history, bar)
+    bar.close()
+    return state, history, runner
+
+
+def prepare_out_dir(out: Path, overwrite: bool, resume: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a folder")
+    if out.exists() and any(out.iterdir()) and not (overwrite or resume):
+        raise ValueError(f"--out {out} exists and is not empty; pass --overwrite to replace it or --resume to continue it")
+    if out.exists() and overwrite and not resume:
+        for name in ("summary.json", CHECKPOINT):
+            (out / name).unlink(missing_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def run_to_dir(
+    algo_name: str,
+    env_name: str,
+    budget: int,
+    seeds: Sequence[int],
+    out: str | Path,
+    settings: dict[str, Any] | None = None,
+    env_params: dict[str, Any] | None = None,
+    overwrite: bool = False,
+    resume: bool = False,
+    progress: bool = True,
+    chunk_steps: int | None = None,
+    checkpoint_seconds: float = 60.0,
+    plots: bool = True,
+) -> dict[str, Any]:
+    """The CLI's `run`: validate everything, search, write the run folder; returns the summary."""
+    env = envs.make_env(env_name, **(env_params or {}))
+    algo = algorithms.make(algo_name, env, budget, **(settings or {}))
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds: need at least one seed")
+    out = Path(out)
+    config = {
+        "algo": algorithms.resolve(algo_name).name,
+        "env": env_name,
+        "env_params": dict(env_params or {}),
+        "budget": int(budget),
+        "seeds": seeds,
+        "settings": dataclasses.asdict(algo.config),
+    }
+    if resume and (out / "config.json").exists():
+        previous = json.loads((out / "config.json").read_text())
+        if previous != json.loads(json.dumps(config, default=qio.jsonable)):
+            raise ValueError(f"--resume: {out}/config.json describes another run; use a new --out")
+    prepare_out_dir(out, overwrite, resume)
+    qio.write_json(out / "config.json", config)
+
+    start = time.perf_counter()
+    runner = Runner(algo, seeds, chunk_steps)
+    state, history = runner.init()
+    elapsed_before = 0.0
+    if resume and (out / CHECKPOINT).exists():
+        state, history, elapsed_before = load_checkpoint(out / CHECKPOINT, state)
+    last_save = [time.perf_counter()]
+
+    def on_chunk(state, history):
+        if time.perf_counter() - last_save[0] >= checkpoint_seconds:
+            save_checkpoint(out / CHECKPOINT, state, history, elapsed_before + time.perf_counter() - start)
+            last_save[0] = time.perf_counter()
+
+    bar = ProgressBar(budget, f"{config['algo']} {env_name} x{len(seeds)} seeds", enabled=progress)
+    try:
+        state, history = runner.advance(state, history, bar, on_chunk)
+    except KeyboardInterrupt:
+        save_checkpoint(out / CHECKPOINT, state, history, elapsed_before + time.perf_counter() - start)
+        raise
+    finally:
+        bar.close()
+    jax.block_until_ready(state)
+    wall = elapsed_before + time.perf_counter() - start
+    save_checkpoint(out / CHECKPOINT, state, history, wall)
+    return write_results(out, env, algo, config, state, history, wall, runner.compile_seconds, plots)
+
+
+def save_checkpoint(path: Path, state, history: History, wall: float) -> None:
+    arrays = qio.state_to_arrays(state)
+    arrays.update({f"history_{k}": v for k, v in history.arrays.items()})
+    arrays["wall_seconds"] = np.float64(wall)
+    qio.write_npz(path, **arrays)
+
+
+def load_checkpoint(path: Path, template):
+    with np.load(path) as f:
+        arrays = dict(f)
+    state = qio.arrays_to_state(template, arrays)
+    history = History({k[len("history_"):]: v for k, v in arrays.items() if k.startswith("history_")})
+    return state, history, float(arrays["wall_seconds"])
+
+
+def archive_arrays(archive, seed_index: int) -> dict[str, np.ndarray]:
+    """The valid entries of one seed's archive as numpy arrays."""
+    n = int(np.asarray(archive.count)[seed_index])
+    fields = dataclasses.asdict(archive.data) if dataclasses.is_dataclass(archive.data) else archive.data
+    return {k: np.asarray(v)[seed_index, :n] for k, v in fields.items()}
+
+
+def write_results(out: Path, env, algo, config, state, history: History, wall: float, compile_seconds: float, plots: bool):
+    seeds = config["seeds"]
+    n_areas = len(env.reward_radii)
+    h = history.arrays
+    header = ["seed", "step", "evaluations", "coverage", "archive_size", "mean_novelty"]
+    header += [f"max_reward_area{a}" for a in range(n_areas)] + [f"rewarded_area{a}" for a in range(n_areas)]
+    rows = []
+    for i, seed in enumerate(seeds):
+        for t in range(history.steps + 1):
+            rows.append([seed, t, int(h["evaluations"][i, t]), f"{h['coverage'][i, t]:.4f}", int(h["archive_size"][i, t]),
+                         f"{h['mean_novelty'][i, t]:.6g}"]
+                        + [f"{h['max_reward'][i, t, a]:.6g}" for a in range(n_areas)]
+                        + [int(h["rewarded"][i, t, a]) for a in range(n_areas)])
+    qio.write_csv(out / "metrics.csv", header, rows)
+
+    files = ["config.json", "metrics.csv", CHECKPOINT]
+    archives = algo.archives(state)
+    for name, archive in archives.items():
+        for i, seed in enumerate(seeds):
+            fname = f"{name}_seed{seed}.npz"
+            qio.write_npz(out / fname, **archive_arrays(archive, i))
+            files.append(fname)
+    if plots:
+        from qdjax import plots as qplots
+
+        files += qplots.write_run_plots(out, env, config, history, {n: [archive_arrays(a, i) for i in range(len(seeds))]
+                                                                   for n, a in archives.items()})
+    evaluations = h["evaluations"][:, -1]
+    summary = {
+        "algo": config["algo"],
+        "env": config["env"],
+        "budget": config["budget"],
+        "seeds": seeds,
+        "coverage": [round(float(c), 4) for c in h["coverage"][:, -1]],
+        "coverage_mean": round(float(h["coverage"][:, -1].mean()), 4),
+        "evaluations": [int(e) for e in evaluations],
+        "archive_size": [int(a) for a in h["archive_size"][:, -1]],
+        "max_reward": {str(a): [round(float(r), 6) for r in h["max_reward"][:, -1, a]] for a in range(n_areas)},
+        "wall_seconds": round(wall, 3),
+        "compile_seconds": round(compile_seconds, 3),
+        "evals_per_second": round(float(evaluations.sum()) / wall, 2),
+        "device": device_name(),
+        "files": files + ["summary.json"],
+    }
+    qio.write_json(out / "summary.json", summary)
+    return summary
