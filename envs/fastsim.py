@@ -15,7 +15,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from envs.geometry import Walls, ray_distances, wall_offsets
+from envs.geometry import Walls, ray_distance, wall_offsets
 
 
 @flax.struct.dataclass
@@ -66,20 +66,21 @@ def contacts(robot: Robot, walls: Walls, pose: Pose):
     when that arc overlaps its quadrant: left for relative angles in (-90, 0) degrees, right for
     (0, 90), as in libfastsim. The overlap test compares cosines, so no trigonometry is needed.
     """
-    dx, dy, dist = wall_offsets(walls, pose.x, pose.y)
-    touching = dist < robot.radius
     c, s = jnp.cos(pose.theta), jnp.sin(pose.theta)
-    fwd = dx * c + dy * s
-    side = dy * c - dx * s
-    norm = jnp.maximum(dist, 1e-6)
-    cos_half = jnp.clip(dist / robot.radius, 0.0, 1.0)
-    sin_half = jnp.sqrt(1.0 - cos_half * cos_half)
-    # Arc centred at angle a0 overlaps the quadrant centred at +-45 deg (half-width 45 deg) iff
-    # cos(a0 -+ 45) > cos(half + 45) = (cos_half - sin_half) / sqrt(2).
-    limit = cos_half - sin_half
-    right = touching & ((fwd + side) > limit * norm)
-    left = touching & ((fwd - side) > limit * norm)
-    return jnp.any(touching), jnp.any(left), jnp.any(right)
+    hit = left = right = jnp.bool_(False)
+    for dx, dy, dist in zip(*wall_offsets(walls, pose.x, pose.y)):
+        touching = dist < robot.radius
+        fwd = dx * c + dy * s
+        side = dy * c - dx * s
+        cos_half = jnp.clip(dist / robot.radius, 0.0, 1.0)
+        sin_half = jnp.sqrt(1.0 - cos_half * cos_half)
+        # Arc centred at angle a0 overlaps the quadrant centred at +-45 deg (half-width 45 deg)
+        # iff cos(a0 -+ 45) > cos(half + 45) = (cos_half - sin_half) / sqrt(2).
+        limit = (cos_half - sin_half) * jnp.maximum(dist, 1e-6)
+        hit = hit | touching
+        right = right | (touching & (fwd + side > limit))
+        left = left | (touching & (fwd - side > limit))
+    return hit, left, right
 
 
 def move(robot: Robot, walls: Walls, pose: Pose, action):
@@ -95,5 +96,8 @@ def move(robot: Robot, walls: Walls, pose: Pose, action):
 def lasers(robot: Robot, walls: Walls, pose: Pose):
     """Distances from the robot's centre along each laser (relative angles in degrees), capped
     at the range; a miss reads the range."""
-    a = pose.theta + jnp.deg2rad(jnp.asarray(robot.laser_angles_deg, jnp.float32))
-    return ray_distances(walls, pose.x, pose.y, jnp.cos(a), jnp.sin(a), robot.laser_range)
+    readings = []
+    for angle in robot.laser_angles_deg:
+        a = pose.theta + math.radians(angle)
+        readings.append(ray_distance(walls, pose.x, pose.y, jnp.cos(a), jnp.sin(a), robot.laser_range))
+    return jnp.stack(readings)

@@ -1,9 +1,11 @@
 """Planar wall geometry shared by the fastsim-style environments.
 
-Walls are oriented rectangles ("thick segments") held as one struct of arrays with a leading wall
-axis, so every query below is a handful of vectorised jnp operations over all walls at once: the
-distance from a point to each wall (collisions), the first hit of a ray (lasers), and a numpy
-rasteriser used by the renderers, the plots and the tests that compare a map with its bitmap.
+Walls are oriented rectangles ("thick segments") held as one struct of arrays. The queries, the
+distance from a point to each wall (collisions) and the first hit of a ray (lasers), loop over
+the walls at trace time with the wall parameters as constants: every operation is then
+elementwise over the batch of robots, so a whole time step fuses into very few kernels (no
+reductions over a wall axis), which is what makes small batches fast. A numpy rasteriser serves
+the renderers, the plots and the tests that compare a map with its bitmap.
 """
 from __future__ import annotations
 
@@ -36,6 +38,11 @@ class Walls:
     def fields(self) -> tuple[np.ndarray, ...]:
         return (self.center, self.axis, self.half_length, self.half_width)
 
+    def rows(self) -> list[tuple[float, ...]]:
+        """(cx, cy, ax, ay, half_length, half_width) per wall, as Python floats (trace constants)."""
+        return [(float(c[0]), float(c[1]), float(a[0]), float(a[1]), float(hl), float(hw))
+                for c, a, hl, hw in zip(*self.fields())]
+
 
 def walls_from_segments(segments, half_widths) -> Walls:
     """Thick segments (x1, y1, x2, y2) with a half width each: the rectangle spans the segment."""
@@ -62,51 +69,49 @@ def border_walls(size: float, thickness: float) -> Walls:
     )
 
 
-def _to_local(walls: Walls, x, y):
-    """Coordinates of the point (x, y) in each wall's frame: (along axis, along normal), (N,).
-
-    Written per component: arrays with a trailing axis of 2 vectorise poorly on CPU."""
-    rx = x - walls.center[:, 0]
-    ry = y - walls.center[:, 1]
-    ax, ay = walls.axis[:, 0], walls.axis[:, 1]
+def _local(wall, x, y):
+    """Coordinates of (x, y) in a wall's frame: (along the axis, along the normal)."""
+    cx, cy, ax, ay, _, _ = wall
+    rx, ry = x - cx, y - cy
     return rx * ax + ry * ay, ry * ax - rx * ay
 
 
 def wall_offsets(walls: Walls, x, y):
-    """For the point (x, y): the offset (dx, dy) to the closest point of each wall and its
-    distance, each (N,); the distance is 0 when the point is inside."""
-    u, v = _to_local(walls, x, y)
-    du = jnp.clip(u, -walls.half_length, walls.half_length) - u
-    dv = jnp.clip(v, -walls.half_width, walls.half_width) - v
-    ax, ay = walls.axis[:, 0], walls.axis[:, 1]
-    dx = du * ax - dv * ay
-    dy = du * ay + dv * ax
-    return dx, dy, jnp.sqrt(du * du + dv * dv)
+    """For the point (x, y), per wall: the offset (dx, dy) to its closest point and the distance
+    (0 inside). Returns three lists with one entry per wall."""
+    dxs, dys, dists = [], [], []
+    for wall in walls.rows():
+        _, _, ax, ay, hl, hw = wall
+        u, v = _local(wall, x, y)
+        du = jnp.clip(u, -hl, hl) - u
+        dv = jnp.clip(v, -hw, hw) - v
+        dxs.append(du * ax - dv * ay)
+        dys.append(du * ay + dv * ax)
+        dists.append(jnp.sqrt(du * du + dv * dv))
+    return dxs, dys, dists
 
 
-def ray_distances(walls: Walls, x, y, cos_a, sin_a, max_range: float):
-    """Distance from (x, y) along each unit direction (cos_a, sin_a), shapes (L,), to the first
-    wall; max_range if none is nearer. Slab test in every wall's frame; a ray starting inside a
-    wall reads 0."""
-    u, v = _to_local(walls, x, y)  # (N,)
-    ax, ay = walls.axis[:, 0], walls.axis[:, 1]
-    c, s = cos_a[:, None], sin_a[:, None]  # (L, 1)
-    du = c * ax + s * ay  # (L, N)
-    dv = s * ax - c * ay
-    tiny = 1e-9
-    # A direction parallel to a slab gets a huge reciprocal instead of inf, so 0 * inf cannot
-    # produce NaN; the slab test then still decides correctly from the sign of the offset.
-    inv_u = 1.0 / jnp.where(jnp.abs(du) < tiny, tiny, du)
-    inv_v = 1.0 / jnp.where(jnp.abs(dv) < tiny, tiny, dv)
-    tu1 = (-walls.half_length - u) * inv_u
-    tu2 = (walls.half_length - u) * inv_u
-    tv1 = (-walls.half_width - v) * inv_v
-    tv2 = (walls.half_width - v) * inv_v
-    t_near = jnp.maximum(jnp.minimum(tu1, tu2), jnp.minimum(tv1, tv2))
-    t_far = jnp.minimum(jnp.maximum(tu1, tu2), jnp.maximum(tv1, tv2))
-    hit = (t_far >= jnp.maximum(t_near, 0.0)) & (t_near <= max_range)
-    t = jnp.where(hit, jnp.maximum(t_near, 0.0), max_range)
-    return jnp.min(t, axis=-1)
+def ray_distance(walls: Walls, x, y, cos_a, sin_a, max_range: float):
+    """Distance from (x, y) along the unit direction (cos_a, sin_a) to the first wall, or
+    max_range if none is nearer. Slab test in each wall's frame; a ray starting inside a wall
+    reads 0."""
+    best = jnp.full(jnp.shape(x), max_range, jnp.float32)
+    for wall in walls.rows():
+        _, _, ax, ay, hl, hw = wall
+        u, v = _local(wall, x, y)
+        du = cos_a * ax + sin_a * ay
+        dv = sin_a * ax - cos_a * ay
+        # A direction parallel to a slab gets a huge reciprocal instead of inf, so 0 * inf cannot
+        # produce NaN; the slab test still decides correctly from the sign of the offset.
+        inv_u = 1.0 / jnp.where(jnp.abs(du) < 1e-9, 1e-9, du)
+        inv_v = 1.0 / jnp.where(jnp.abs(dv) < 1e-9, 1e-9, dv)
+        tu1, tu2 = (-hl - u) * inv_u, (hl - u) * inv_u
+        tv1, tv2 = (-hw - v) * inv_v, (hw - v) * inv_v
+        t_near = jnp.maximum(jnp.minimum(tu1, tu2), jnp.minimum(tv1, tv2))
+        t_far = jnp.minimum(jnp.maximum(tu1, tu2), jnp.maximum(tv1, tv2))
+        hit = t_far >= jnp.maximum(t_near, 0.0)
+        best = jnp.where(hit, jnp.minimum(best, jnp.maximum(t_near, 0.0)), best)
+    return best
 
 
 def rasterize(walls: Walls, resolution: int, world_size: float, supersample: int = 1) -> np.ndarray:

@@ -30,7 +30,9 @@ def knn_novelty(queries, reference, reference_mask, k: int, queries_in_reference
     d = jnp.where(reference_mask[None, :], d, jnp.inf)
     skip = 1 if queries_in_reference else 0
     n = min(k + skip, reference.shape[0])
-    nearest = -jax.lax.top_k(-d, n)[0][:, skip:]  # ascending
-    valid = jnp.isfinite(nearest)
+    nearest = -jax.lax.top_k(-d, n)[0]  # ascending
+    # Skip the first column with a mask, not a slice: on XLA:CPU slicing the top_k output made
+    # it fall back to a full sort (12x slower at 300 x 12,800).
+    valid = jnp.isfinite(nearest) & (jnp.arange(n) >= skip)[None, :]
     total = jnp.where(valid, nearest, 0.0).sum(-1)
     return total / jnp.maximum(valid.sum(-1), 1)

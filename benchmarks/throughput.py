@@ -1,0 +1,128 @@
+"""Throughput of environment rollouts and of whole search generations.
+
+Rows: rollouts of random genomes at several batch sizes (evaluations/s and env steps/s), one NS
+generation inside a compiled chunk (200 genomes x 2000 steps, novelty against an archive sized
+for 500,000 evaluations, selection and archive update included), and optionally a whole NS run.
+Prints a table and writes JSON (default benchmarks/results/throughput_<device>.json).
+
+  python benchmarks/throughput.py                       # CPU-sized defaults
+  python benchmarks/throughput.py --batches 200,32768,65536 --full-run 500000   # on a GPU
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import envs  # noqa: E402
+import qdjax  # noqa: E402
+from envs.base import evaluate  # noqa: E402
+from qdjax.run import Runner, device_name  # noqa: E402
+
+
+def timed(fn, *args, repeats: int = 5):
+    """(compile+first call seconds, median seconds of the following calls)."""
+    t = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return first, float(np.median(times))
+
+
+def rollout_rows(env_name: str, batches, unrolls, repeats: int):
+    env = envs.make_env(env_name)
+    rows = []
+    for unroll in unrolls:
+        f = jax.jit(lambda g, u=unroll: evaluate(env, g, unroll=u).descriptor)
+        for b in batches:
+            genomes = jax.random.normal(jax.random.key(b), (b, env.controller.genome_size))
+            first, dt = timed(f, genomes, repeats=repeats)
+            rows.append({"kind": "rollout", "env": env_name, "batch": b, "unroll": unroll, "ms": dt * 1e3,
+                         "evals_per_s": b / dt, "steps_per_s": b * env.episode_length / dt, "compile_s": first - dt})
+    return rows
+
+
+def generation_row(env_name: str, budget: int, steps: int, repeats: int):
+    """Mean time of one NS generation inside a compiled chunk of `steps` generations."""
+    env = envs.make_env(env_name)
+    algo = qdjax.make("ns", env, budget)
+    runner = Runner(algo, [0], chunk_steps=steps)
+    state, _ = runner.init()
+    compiled = runner._compile(state)
+    jax.block_until_ready(compiled(state, jnp.int32(steps)))  # warm-up; the state is donated
+    state, _ = runner.init()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        state, m = compiled(state, jnp.int32(steps))
+        jax.block_until_ready(state)
+        times.append((time.perf_counter() - t) / steps)
+    dt = float(np.median(times))
+    lam = algo.config.offspring_size
+    return {"kind": "ns_generation", "env": env_name, "batch": lam, "archive_capacity": algo.config.archive_capacity,
+            "ms": dt * 1e3, "evals_per_s": lam / dt, "steps_per_s": lam * env.episode_length / dt}
+
+
+def full_run_row(env_name: str, budget: int, seeds: int):
+    env = envs.make_env(env_name)
+    t = time.perf_counter()
+    algo = qdjax.make("ns", env, budget)
+    runner = Runner(algo, list(range(seeds)))
+    state, history = runner.init()
+    state, history = runner.advance(state, history)
+    jax.block_until_ready(state)
+    wall = time.perf_counter() - t
+    return {"kind": "ns_full_run", "env": env_name, "budget": budget, "seeds": seeds, "wall_s": wall,
+            "compile_s": runner.compile_seconds, "evals_per_s": budget * seeds / wall,
+            "coverage": [float(c) for c in history.final("coverage")]}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="hardmaze")
+    p.add_argument("--batches", default="200,1024,4096")
+    p.add_argument("--unroll", default="1")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--generation-steps", type=int, default=10, help="generations per timed chunk (0: skip)")
+    p.add_argument("--generation-budget", type=int, default=500_000, help="sizes the archive of the timed generation")
+    p.add_argument("--full-run", type=int, default=0, help="also time a whole NS run of this budget (0: skip)")
+    p.add_argument("--full-run-seeds", type=int, default=1)
+    p.add_argument("--out", default=None)
+    a = p.parse_args(argv)
+
+    device = device_name()
+    rows = rollout_rows(a.env, [int(b) for b in a.batches.split(",")], [int(u) for u in a.unroll.split(",")], a.repeats)
+    if a.generation_steps:
+        rows.append(generation_row(a.env, a.generation_budget, a.generation_steps, a.repeats))
+    if a.full_run:
+        rows.append(full_run_row(a.env, a.full_run, a.full_run_seeds))
+
+    print(f"device: {device}  jax {jax.__version__}")
+    print(f"{'kind':<14} {'env':<10} {'batch':>7} {'unroll':>6} {'ms/call':>10} {'evals/s':>12} {'env steps/s':>12}")
+    for r in rows:
+        if r["kind"] == "ns_full_run":
+            print(f"{r['kind']:<14} {r['env']:<10} budget {r['budget']} x{r['seeds']} seeds: {r['wall_s']:.1f} s "
+                  f"(compile {r['compile_s']:.1f} s), {r['evals_per_s']:.0f} evals/s, coverage {r['coverage']}")
+            continue
+        print(f"{r['kind']:<14} {r['env']:<10} {r['batch']:>7} {r.get('unroll', ''):>6} {r['ms']:>10.2f} "
+              f"{r['evals_per_s']:>12.4g} {r['steps_per_s']:>12.3e}")
+    out = Path(a.out) if a.out else Path(__file__).parent / "results" / f"throughput_{device.replace(':', '_').replace(' ', '_')}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"device": device, "jax": jax.__version__, "rows": rows}, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
