@@ -1,7 +1,8 @@
 """The 50x50 coverage grid over an environment's ground-truth descriptor bounds.
 
 Cells follow numpy.histogram2d: equal bins between the bounds, a point on the upper bound falls
-in the last bin, points outside the bounds fall in no cell. Coverage is the percentage of cells
+in the last bin, points outside the bounds fall in no cell (computed in float32, so a point
+within rounding of an inner bin edge may land in the neighbouring cell). Coverage is the percentage of cells
 reached at least once. The same cell indexing serves the MAP-Elites grid.
 """
 from __future__ import annotations
