@@ -41,6 +41,17 @@ def timed(fn, *args, repeats: int = 5):
     return first, float(np.median(times))
 
 
+def report(row):
+    """Print a row as soon as it is measured (a long GPU call may be cut off)."""
+    if row["kind"] == "ns_full_run":
+        print(f"{row['kind']:<14} {row['env']:<10} budget {row['budget']} x{row['seeds']} seeds: {row['wall_s']:.1f} s "
+              f"(compile {row['compile_s']:.1f} s), {row['evals_per_s']:.0f} evals/s, coverage {row['coverage']}", flush=True)
+    else:
+        print(f"{row['kind']:<14} {row['env']:<10} {row['batch']:>7} {row.get('unroll', ''):>6} {row['ms']:>10.2f} "
+              f"{row['evals_per_s']:>12.4g} {row['steps_per_s']:>12.3e}  compile {row.get('compile_s', 0):.1f} s", flush=True)
+    return row
+
+
 def rollout_rows(env_name: str, batches, unrolls, repeats: int):
     env = envs.make_env(env_name)
     rows = []
@@ -49,8 +60,9 @@ def rollout_rows(env_name: str, batches, unrolls, repeats: int):
         for b in batches:
             genomes = jax.random.normal(jax.random.key(b), (b, env.controller.genome_size))
             first, dt = timed(f, genomes, repeats=repeats)
-            rows.append({"kind": "rollout", "env": env_name, "batch": b, "unroll": unroll, "ms": dt * 1e3,
-                         "evals_per_s": b / dt, "steps_per_s": b * env.episode_length / dt, "compile_s": first - dt})
+            rows.append(report({"kind": "rollout", "env": env_name, "batch": b, "unroll": unroll, "ms": dt * 1e3,
+                                "evals_per_s": b / dt, "steps_per_s": b * env.episode_length / dt,
+                                "compile_s": first - dt}))
     return rows
 
 
@@ -103,21 +115,13 @@ def main(argv=None):
     a = p.parse_args(argv)
 
     device = device_name()
-    rows = rollout_rows(a.env, [int(b) for b in a.batches.split(",")], [int(u) for u in a.unroll.split(",")], a.repeats)
-    if a.generation_steps:
-        rows.append(generation_row(a.env, a.generation_budget, a.generation_steps, a.repeats))
-    if a.full_run:
-        rows.append(full_run_row(a.env, a.full_run, a.full_run_seeds))
-
     print(f"device: {device}  jax {jax.__version__}")
     print(f"{'kind':<14} {'env':<10} {'batch':>7} {'unroll':>6} {'ms/call':>10} {'evals/s':>12} {'env steps/s':>12}")
-    for r in rows:
-        if r["kind"] == "ns_full_run":
-            print(f"{r['kind']:<14} {r['env']:<10} budget {r['budget']} x{r['seeds']} seeds: {r['wall_s']:.1f} s "
-                  f"(compile {r['compile_s']:.1f} s), {r['evals_per_s']:.0f} evals/s, coverage {r['coverage']}")
-            continue
-        print(f"{r['kind']:<14} {r['env']:<10} {r['batch']:>7} {r.get('unroll', ''):>6} {r['ms']:>10.2f} "
-              f"{r['evals_per_s']:>12.4g} {r['steps_per_s']:>12.3e}")
+    rows = rollout_rows(a.env, [int(b) for b in a.batches.split(",")], [int(u) for u in a.unroll.split(",")], a.repeats)
+    if a.generation_steps:
+        rows.append(report(generation_row(a.env, a.generation_budget, a.generation_steps, a.repeats)))
+    if a.full_run:
+        rows.append(report(full_run_row(a.env, a.full_run, a.full_run_seeds)))
     out = Path(a.out) if a.out else Path(__file__).parent / "results" / f"throughput_{device.replace(':', '_').replace(' ', '_')}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"device": device, "jax": jax.__version__, "rows": rows}, indent=2))

@@ -52,10 +52,9 @@ class MLPController:
         return params
 
     def __call__(self, params, obs, t=None):
-        # Unrolled into scalar multiply-adds: under vmap over genomes a matmul would become many
-        # tiny batched GEMMs and a sum a reduction kernel, while this fuses with the rest of the
-        # time step into one elementwise loop.
-        x = [obs[..., i] for i in range(self.layer_sizes[0])]
-        for (w, b), n_out in zip(params, self.layer_sizes[1:]):
-            x = [squash(sum(x[i] * w[i, j] for i in range(len(x))) + b) for j in range(n_out)]
-        return jnp.stack(x, axis=-1)
+        x = obs
+        for w, b in params:
+            # Broadcast-multiply-and-sum rather than a matmul: under vmap over genomes a matmul
+            # becomes many tiny batched GEMMs, this a small fused reduction.
+            x = squash((x[..., :, None] * w).sum(-2) + b)
+        return x

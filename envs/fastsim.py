@@ -66,21 +66,19 @@ def contacts(robot: Robot, walls: Walls, pose: Pose):
     when that arc overlaps its quadrant: left for relative angles in (-90, 0) degrees, right for
     (0, 90), as in libfastsim. The overlap test compares cosines, so no trigonometry is needed.
     """
+    dx, dy, dist = wall_offsets(walls, pose.x, pose.y)
     c, s = jnp.cos(pose.theta), jnp.sin(pose.theta)
-    hit = left = right = jnp.bool_(False)
-    for dx, dy, dist in zip(*wall_offsets(walls, pose.x, pose.y)):
-        touching = dist < robot.radius
-        fwd = dx * c + dy * s
-        side = dy * c - dx * s
-        cos_half = jnp.clip(dist / robot.radius, 0.0, 1.0)
-        sin_half = jnp.sqrt(1.0 - cos_half * cos_half)
-        # Arc centred at angle a0 overlaps the quadrant centred at +-45 deg (half-width 45 deg)
-        # iff cos(a0 -+ 45) > cos(half + 45) = (cos_half - sin_half) / sqrt(2).
-        limit = (cos_half - sin_half) * jnp.maximum(dist, 1e-6)
-        hit = hit | touching
-        right = right | (touching & (fwd + side > limit))
-        left = left | (touching & (fwd - side > limit))
-    return hit, left, right
+    touching = dist < robot.radius
+    fwd = dx * c + dy * s
+    side = dy * c - dx * s
+    cos_half = jnp.clip(dist / robot.radius, 0.0, 1.0)
+    sin_half = jnp.sqrt(1.0 - cos_half * cos_half)
+    # Arc centred at angle a0 overlaps the quadrant centred at +-45 deg (half-width 45 deg) iff
+    # cos(a0 -+ 45) > cos(half + 45) = (cos_half - sin_half) / sqrt(2).
+    limit = (cos_half - sin_half) * jnp.maximum(dist, 1e-6)
+    right = touching & (fwd + side > limit)
+    left = touching & (fwd - side > limit)
+    return jnp.any(touching, axis=0), jnp.any(left, axis=0), jnp.any(right, axis=0)
 
 
 def move(robot: Robot, walls: Walls, pose: Pose, action):

@@ -1,11 +1,10 @@
 """Planar wall geometry shared by the fastsim-style environments.
 
-Walls are oriented rectangles ("thick segments") held as one struct of arrays. The queries, the
-distance from a point to each wall (collisions) and the first hit of a ray (lasers), loop over
-the walls at trace time with the wall parameters as constants: every operation is then
-elementwise over the batch of robots, so a whole time step fuses into very few kernels (no
-reductions over a wall axis), which is what makes small batches fast. A numpy rasteriser serves
-the renderers, the plots and the tests that compare a map with its bitmap.
+Walls are oriented rectangles ("thick segments") held as one struct of arrays with a leading wall
+axis, so each query is a few vectorised jnp operations over all walls at once: the distance from
+a point to each wall (collisions) and the first hit of a ray (lasers). (Unrolling the wall loop
+at trace time fuses better on CPU but made XLA:GPU compile the rollout for minutes.) A numpy
+rasteriser serves the renderers, the plots and the tests that compare a map with its bitmap.
 """
 from __future__ import annotations
 
@@ -69,49 +68,48 @@ def border_walls(size: float, thickness: float) -> Walls:
     )
 
 
-def _local(wall, x, y):
-    """Coordinates of (x, y) in a wall's frame: (along the axis, along the normal)."""
-    cx, cy, ax, ay, _, _ = wall
+def _per_wall(walls: Walls, x):
+    """Wall parameters shaped (N, 1, ...) to broadcast against points of shape x.shape."""
+    shape = (-1,) + (1,) * jnp.ndim(x)
+    return (walls.center[:, 0].reshape(shape), walls.center[:, 1].reshape(shape), walls.axis[:, 0].reshape(shape),
+            walls.axis[:, 1].reshape(shape), walls.half_length.reshape(shape), walls.half_width.reshape(shape))
+
+
+def _local(walls: Walls, x, y):
+    """Coordinates of (x, y) in each wall's frame, (N, ...) each: along the axis, along the normal."""
+    cx, cy, ax, ay, _, _ = _per_wall(walls, x)
     rx, ry = x - cx, y - cy
     return rx * ax + ry * ay, ry * ax - rx * ay
 
 
 def wall_offsets(walls: Walls, x, y):
-    """For the point (x, y), per wall: the offset (dx, dy) to its closest point and the distance
-    (0 inside). Returns three lists with one entry per wall."""
-    dxs, dys, dists = [], [], []
-    for wall in walls.rows():
-        _, _, ax, ay, hl, hw = wall
-        u, v = _local(wall, x, y)
-        du = jnp.clip(u, -hl, hl) - u
-        dv = jnp.clip(v, -hw, hw) - v
-        dxs.append(du * ax - dv * ay)
-        dys.append(du * ay + dv * ax)
-        dists.append(jnp.sqrt(du * du + dv * dv))
-    return dxs, dys, dists
+    """For points (x, y) of any shape S, per wall (N, *S): the offset (dx, dy) to the wall's
+    closest point and the distance (0 inside)."""
+    _, _, ax, ay, hl, hw = _per_wall(walls, x)
+    u, v = _local(walls, x, y)
+    du = jnp.clip(u, -hl, hl) - u
+    dv = jnp.clip(v, -hw, hw) - v
+    return du * ax - dv * ay, du * ay + dv * ax, jnp.sqrt(du * du + dv * dv)
 
 
 def ray_distance(walls: Walls, x, y, cos_a, sin_a, max_range: float):
-    """Distance from (x, y) along the unit direction (cos_a, sin_a) to the first wall, or
+    """Distance from (x, y) along the unit direction (cos_a, sin_a) (all of one shape) to the first wall, or
     max_range if none is nearer. Slab test in each wall's frame; a ray starting inside a wall
     reads 0."""
-    best = jnp.full(jnp.shape(x), max_range, jnp.float32)
-    for wall in walls.rows():
-        _, _, ax, ay, hl, hw = wall
-        u, v = _local(wall, x, y)
-        du = cos_a * ax + sin_a * ay
-        dv = sin_a * ax - cos_a * ay
-        # A direction parallel to a slab gets a huge reciprocal instead of inf, so 0 * inf cannot
-        # produce NaN; the slab test still decides correctly from the sign of the offset.
-        inv_u = 1.0 / jnp.where(jnp.abs(du) < 1e-9, 1e-9, du)
-        inv_v = 1.0 / jnp.where(jnp.abs(dv) < 1e-9, 1e-9, dv)
-        tu1, tu2 = (-hl - u) * inv_u, (hl - u) * inv_u
-        tv1, tv2 = (-hw - v) * inv_v, (hw - v) * inv_v
-        t_near = jnp.maximum(jnp.minimum(tu1, tu2), jnp.minimum(tv1, tv2))
-        t_far = jnp.minimum(jnp.maximum(tu1, tu2), jnp.maximum(tv1, tv2))
-        hit = t_far >= jnp.maximum(t_near, 0.0)
-        best = jnp.where(hit, jnp.minimum(best, jnp.maximum(t_near, 0.0)), best)
-    return best
+    _, _, ax, ay, hl, hw = _per_wall(walls, x)
+    u, v = _local(walls, x, y)
+    du = cos_a * ax + sin_a * ay
+    dv = sin_a * ax - cos_a * ay
+    # A direction parallel to a slab gets a huge reciprocal instead of inf, so 0 * inf cannot
+    # produce NaN; the slab test still decides correctly from the sign of the offset.
+    inv_u = 1.0 / jnp.where(jnp.abs(du) < 1e-9, 1e-9, du)
+    inv_v = 1.0 / jnp.where(jnp.abs(dv) < 1e-9, 1e-9, dv)
+    tu1, tu2 = (-hl - u) * inv_u, (hl - u) * inv_u
+    tv1, tv2 = (-hw - v) * inv_v, (hw - v) * inv_v
+    t_near = jnp.maximum(jnp.minimum(tu1, tu2), jnp.minimum(tv1, tv2))
+    t_far = jnp.minimum(jnp.maximum(tu1, tu2), jnp.maximum(tv1, tv2))
+    t = jnp.where(t_far >= jnp.maximum(t_near, 0.0), jnp.maximum(t_near, 0.0), max_range)
+    return jnp.minimum(jnp.min(t, axis=0), max_range)
 
 
 def rasterize(walls: Walls, resolution: int, world_size: float, supersample: int = 1) -> np.ndarray:

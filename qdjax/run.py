@@ -54,6 +54,21 @@ class History:
         return self.arrays[name][:, -1]
 
 
+def seed_map(fn, n_seeds: int, in_axes=0):
+    """`jax.vmap` over seeds; with one seed, squeeze the axis instead: a size-1 batch axis made
+    XLA:CPU run the rollout 4x slower, and is pure overhead anyway."""
+    if n_seeds > 1:
+        return jax.vmap(fn, in_axes=in_axes)
+    axes = in_axes if isinstance(in_axes, tuple) else None
+
+    def single(*args):
+        squeezed = [a if (axes is not None and axes[i] is None) else jax.tree.map(lambda x: x[0], a)
+                    for i, a in enumerate(args)]
+        return jax.tree.map(lambda x: x[None], fn(*squeezed))
+
+    return single
+
+
 class Runner:
     """Compiled init / chunk functions for one algorithm over a fixed set of seeds."""
 
@@ -71,9 +86,10 @@ class Runner:
 
             return jax.lax.scan(body, state, jnp.arange(self.chunk_steps))
 
-        self._init = jax.jit(jax.vmap(algo.init))
-        self._metrics = jax.jit(jax.vmap(algo.metrics))
-        self._chunk = jax.jit(jax.vmap(chunk, in_axes=(0, None)), donate_argnums=0)
+        n_seeds = len(self.seeds)
+        self._init = jax.jit(seed_map(algo.init, n_seeds))
+        self._metrics = jax.jit(seed_map(algo.metrics, n_seeds))
+        self._chunk = jax.jit(seed_map(chunk, n_seeds, in_axes=(0, None)), donate_argnums=0)
         self._compiled = None
 
     def keys(self):
