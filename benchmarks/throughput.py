@@ -73,8 +73,7 @@ def generation_row(env_name: str, budget: int, steps: int, repeats: int):
     runner = Runner(algo, [0], chunk_steps=steps)
     state, _ = runner.init()
     compiled = runner._compile(state)
-    jax.block_until_ready(compiled(state, jnp.int32(steps)))  # warm-up; the state is donated
-    state, _ = runner.init()
+    jax.block_until_ready(compiled(state, jnp.int32(steps)))  # warm-up
     times = []
     for _ in range(repeats):
         t = time.perf_counter()

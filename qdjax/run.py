@@ -42,9 +42,10 @@ class History:
     def from_metrics(cls, metrics) -> "History":
         return cls({k: np.asarray(v)[:, None] for k, v in dataclasses.asdict(metrics).items()})
 
-    def extend(self, metrics, n: int) -> None:
-        for k, v in dataclasses.asdict(metrics).items():
-            self.arrays[k] = np.concatenate([self.arrays[k], np.asarray(v)[:, :n]], axis=1)
+    def extend(self, metrics, n: int) -> "History":
+        """A new History with the first n steps of `metrics` (S, chunk, ...) appended."""
+        new = {k: np.concatenate([self.arrays[k], np.asarray(v)[:, :n]], axis=1) for k, v in dataclasses.asdict(metrics).items()}
+        return History(new)
 
     @property
     def steps(self) -> int:
@@ -89,8 +90,11 @@ class Runner:
         n_seeds = len(self.seeds)
         self._init = jax.jit(seed_map(algo.init, n_seeds))
         self._metrics = jax.jit(seed_map(algo.metrics, n_seeds))
-        self._chunk = jax.jit(seed_map(chunk, n_seeds, in_axes=(0, None)), donate_argnums=0)
+        # No buffer donation: the previous state must stay valid until the next chunk's metrics
+        # are in, so that an interruption at any point can checkpoint a consistent pair.
+        self._chunk = jax.jit(seed_map(chunk, n_seeds, in_axes=(0, None)))
         self._compiled = None
+        self.latest = None  # (state, history) after the last completed chunk
 
     def keys(self):
         return jax.vmap(jax.random.key)(jnp.asarray(self.seeds, jnp.uint32))
@@ -109,11 +113,13 @@ class Runner:
     def advance(self, state, history: History, progress: ProgressBar | None = None, on_chunk=None):
         """Run the remaining steps; `on_chunk(state, history)` is called after each chunk."""
         compiled = self._compile(state)
+        self.latest = (state, history)
         while history.steps < self.algo.n_steps:
             n = min(self.chunk_steps, self.algo.n_steps - history.steps)
-            state, metrics = compiled(state, jnp.int32(n))
-            metrics = jax.tree.map(np.asarray, metrics)
-            history.extend(metrics, n)
+            new_state, metrics = compiled(state, jnp.int32(n))
+            history = history.extend(jax.tree.map(np.asarray, metrics), n)
+            state = new_state
+            self.latest = (state, history)
             if progress is not None:
                 cov = history.final("coverage")
                 progress.update(int(history.final("evaluations").min()), f"coverage {cov.mean():5.1f}%")
@@ -186,6 +192,7 @@ def run_to_dir(
     elapsed_before = 0.0
     if resume and (out / CHECKPOINT).exists():
         state, history, elapsed_before = load_checkpoint(out / CHECKPOINT, state)
+    runner.latest = (state, history)
     last_save = [time.perf_counter()]
 
     def on_chunk(state, history):
@@ -197,7 +204,8 @@ def run_to_dir(
     try:
         state, history = runner.advance(state, history, bar, on_chunk)
     except KeyboardInterrupt:
-        save_checkpoint(out / CHECKPOINT, state, history, elapsed_before + time.perf_counter() - start)
+        if runner.latest is not None:
+            save_checkpoint(out / CHECKPOINT, *runner.latest, elapsed_before + time.perf_counter() - start)
         raise
     finally:
         bar.close()

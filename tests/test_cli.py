@@ -1,0 +1,158 @@
+"""The command line and the run folder: listing, bad input caught before compilation, refusal
+to clobber results, atomic writes, the files of a finished run, and resume."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import qdjax.run
+from qdjax import cli
+from qdjax import io as qio
+
+TINY = ["--budget", "140", "--set", "pop_size=20", "--set", "env.episode_length=60", "--no-progress"]
+
+
+@pytest.fixture
+def no_compile(monkeypatch):
+    """Fail loudly if anything reaches the compiled search."""
+    def boom(*a, **k):
+        raise AssertionError("the search was built before the input was validated")
+
+    monkeypatch.setattr(qdjax.run, "Runner", boom)
+
+
+def run_cli(capsys, *argv):
+    code = cli.main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_list_names_algorithms_and_envs(capsys):
+    code, out, _ = run_cli(capsys, "list")
+    assert code == 0
+    for name in ("ns", "pns", "rns", "rs", "rnd", "hardmaze"):
+        assert name in out
+
+
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["run", "nope", "hardmaze"], "unknown algorithm 'nope'; valid: ns, ns_multi, pns, rns, rs"),
+        (["run", "ns", "mars"], "unknown environment 'mars'; valid: hardmaze"),
+        (["run", "ns", "hardmaze", "--set", "bogus=1"], "unknown --set key 'bogus'"),
+        (["run", "ns", "hardmaze", "--set", "env.gravity=1"], "unknown --set key 'env.gravity'"),
+        (["run", "ns", "hardmaze", "--set", "sigma=-0.1"], "sigma=-0.1 is invalid: must be a finite number > 0"),
+        (["run", "ns", "hardmaze", "--set", "k=300"], "k=300 is invalid: must be < the smallest reference set"),
+        (["run", "ns", "hardmaze", "--set", "k=abc"], "k='abc' is invalid: must be an integer"),
+        (["run", "ns", "hardmaze", "--set", "descriptor=pixels"], "descriptor='pixels' is invalid: must be one of"),
+        (["run", "ns", "hardmaze", "--seeds", "0"], "--seeds=0 is invalid"),
+        (["run", "ns", "hardmaze", "--set", "env.episode_length=0"], "episode_length=0: must be >= 1"),
+    ],
+)
+def test_bad_input_is_rejected_before_compilation(capsys, tmp_path, no_compile, argv, message):
+    budget = [] if "--budget" in argv else ["--budget", "1000"]
+    code, _, err = run_cli(capsys, *argv, *budget, "--out", str(tmp_path / "run"))
+    assert code == 2
+    assert message in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_budget_below_one_generation(capsys, tmp_path, no_compile):
+    code, _, err = run_cli(capsys, "run", "ns", "hardmaze", "--budget", "250", "--out", str(tmp_path / "r"))
+    assert code == 2 and "budget=250 is invalid: must cover the initial population and one generation (>= 300)" in err
+
+
+def test_non_empty_out_is_refused_without_overwrite(capsys, tmp_path, no_compile):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "notes.txt").write_text("precious")
+    code, _, err = run_cli(capsys, "run", "ns", "hardmaze", "--budget", "1000", "--out", str(out))
+    assert code == 2 and "is not empty; pass --overwrite" in err
+    assert (out / "notes.txt").read_text() == "precious"
+
+
+def test_atomic_write_leaves_no_partial_file(tmp_path):
+    target = tmp_path / "summary.json"
+    qio.write_json(target, {"old": 1})
+
+    class Unserialisable:
+        pass
+
+    with pytest.raises(TypeError):
+        qio.write_json(target, {"a": 1, "b": Unserialisable()})
+    assert json.loads(target.read_text()) == {"old": 1}
+    assert [p.name for p in tmp_path.iterdir()] == ["summary.json"]  # no temporary left behind
+
+
+def test_interrupted_run_leaves_no_summary(tmp_path, monkeypatch):
+    out = tmp_path / "run"
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(qdjax.run.Runner, "advance", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        qdjax.run.run_to_dir("ns", "hardmaze", 140, [0], out, settings={"pop_size": 20},
+                             env_params={"episode_length": 60}, progress=False)
+    assert (out / "config.json").exists()
+    assert (out / "checkpoint.npz").exists()
+    assert not (out / "summary.json").exists()
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "run"
+    code = cli.main(["run", "ns", "hardmaze", "--seeds", "2", "--out", str(out), *TINY])
+    assert code == 0
+    return out
+
+
+def test_run_folder_contents(finished_run):
+    summary = json.loads((finished_run / "summary.json").read_text())
+    for key in ("algo", "env", "budget", "seeds", "coverage", "evaluations", "wall_seconds", "evals_per_second"):
+        assert key in summary
+    assert summary["algo"] == "ns" and summary["env"] == "hardmaze" and summary["seeds"] == [0, 1]
+    assert summary["evaluations"] == [140, 140]
+    assert len(summary["coverage"]) == 2 and all(0 < c <= 100 for c in summary["coverage"])
+    config = json.loads((finished_run / "config.json").read_text())
+    assert config["settings"]["pop_size"] == 20 and config["env_params"] == {"episode_length": 60}
+    rows = (finished_run / "metrics.csv").read_text().strip().splitlines()
+    assert rows[0].startswith("seed,step,evaluations,coverage")
+    assert len(rows) == 1 + 2 * (1 + 3)  # header + 2 seeds x (init + 3 generations)
+    last = rows[-1].split(",")
+    assert int(last[2]) == 140 and float(last[3]) == pytest.approx(summary["coverage"][1], abs=1e-3)
+    with np.load(finished_run / "archive_seed1.npz") as a:
+        assert a["genome"].shape == (15, 63) and a["point"].shape == (15, 2)
+        assert np.all((a["point"] >= 0) & (a["point"] <= 1))
+    for png in ("archive.png", "coverage.png"):
+        assert (finished_run / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_resume_continues_a_checkpointed_run(tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    calls = {"n": 0}
+    real_extend = qdjax.run.History.extend
+
+    def stop_after_first_chunk(self, metrics, n):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt  # in the middle of the second chunk
+        return real_extend(self, metrics, n)
+
+    monkeypatch.setattr(qdjax.run.History, "extend", stop_after_first_chunk)
+    args = dict(settings={"pop_size": 20}, env_params={"episode_length": 60}, progress=False, chunk_steps=1,
+                checkpoint_seconds=0.0)
+    with pytest.raises(KeyboardInterrupt):
+        qdjax.run.run_to_dir("ns", "hardmaze", 140, [0], out, **args)
+    monkeypatch.setattr(qdjax.run.History, "extend", real_extend)
+    with np.load(out / "checkpoint.npz") as c:
+        assert c["history_evaluations"].tolist() == [[20, 60]]  # init + the one finished chunk
+    assert not (out / "summary.json").exists()
+    resumed = qdjax.run.run_to_dir("ns", "hardmaze", 140, [0], out, resume=True, **args)
+    fresh = qdjax.run.run_to_dir("ns", "hardmaze", 140, [0], tmp_path / "fresh", **args)
+    assert resumed["evaluations"] == [140]
+    assert resumed["coverage"] == fresh["coverage"]
+    with np.load(out / "archive_seed0.npz") as a, np.load(tmp_path / "fresh" / "archive_seed0.npz") as b:
+        np.testing.assert_array_equal(a["genome"], b["genome"])
