@@ -121,7 +121,7 @@ def main(argv=None):
         rows.append(report(generation_row(a.env, a.generation_budget, a.generation_steps, a.repeats)))
     if a.full_run:
         rows.append(report(full_run_row(a.env, a.full_run, a.full_run_seeds)))
-    out = Path(a.out) if a.out else Path(__file__).parent / "results" / f"throughput_{device.replace(':', '_').replace(' ', '_')}.json"
+    out = Path(a.out) if a.out else Path(__file__).parent / "results" / f"throughput_{jax.devices()[0].platform}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"device": device, "jax": jax.__version__, "rows": rows}, indent=2))
     print(f"wrote {out}")

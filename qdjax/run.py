@@ -28,8 +28,21 @@ CHECKPOINT = "checkpoint.npz"
 
 
 def device_name() -> str:
+    """The accelerator's name, or the CPU's model and core count."""
     d = jax.devices()[0]
-    return f"{d.platform}:{getattr(d, 'device_kind', '')}".rstrip(":")
+    if d.platform != "cpu":
+        return f"{d.platform}: {d.device_kind}"
+    model = "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import os
+
+    return f"cpu: {model} ({os.cpu_count()} cores)"
 
 
 @dataclasses.dataclass
