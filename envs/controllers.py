@@ -58,3 +58,30 @@ class MLPController:
             # becomes many tiny batched GEMMs, this a small fused reduction.
             x = squash((x[..., :, None] * w).sum(-2) + b)
         return x
+
+
+@dataclasses.dataclass(frozen=True)
+class PolynomialDMP:
+    """TAXONS' open-loop policy: per joint a polynomial of degree `degree` in x = cos(t / T),
+    a(t) = sum_i w_i x^i, with T the episode length (time is normalised as in the original).
+    The genome is the (joints, degree + 1) coefficients, row-major."""
+
+    n_joints: int
+    horizon: int
+    degree: int = 5
+
+    @property
+    def genome_size(self) -> int:
+        return self.n_joints * (self.degree + 1)
+
+    @property
+    def output_size(self) -> int:
+        return self.n_joints
+
+    def decode(self, genome):
+        return genome.reshape(self.n_joints, self.degree + 1)
+
+    def __call__(self, params, obs, t):
+        x = jnp.cos(jnp.asarray(t, jnp.float32) / self.horizon)
+        powers = x ** jnp.arange(self.degree + 1, dtype=jnp.float32)
+        return (params * powers).sum(-1)

@@ -1,0 +1,58 @@
+"""Billiard (TAXONS): the Curling table with TAXONS' parameters and an open-loop DMP policy.
+
+Same physics as Curling (`envs/table.py`) with ball radius 0.2, density 0.5, restitution 0.7,
+damping 1 (linear and angular), links of restitution 0 (TAXONS' LINK_ELASTICITY), joint 0 limited
+to +-pi/2 and joint 1 free, as in the original gym_billiard. The policy is a 5th-degree polynomial
+DMP per joint of the normalised time (genome 12), giving joint speeds. 300 steps (the text says
+500). Two holes at (-1.5, 1.5) and (1.5, 1.5), radius 0.4: as in the original, the episode ends
+when the ball's centre enters one, and a final position inside a hole is rewarded (R - d) / R.
+The descriptor is the final ball position (grid [-1.35, 1.35]^2). Frames never show the arm:
+TAXONS moves it out of the table before the final observation.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import ClassVar
+
+import jax.numpy as jnp
+import numpy as np
+
+from envs import table
+from envs.base import area_reward
+from envs.controllers import PolynomialDMP
+from envs.curling import Curling
+
+BILLIARD_TABLE = table.TableParams(
+    ball_radius=0.2,
+    ball_density=0.5,
+    ball_restitution=0.7,
+    linear_damping=1.0,
+    angular_damping=1.0,
+    joint_limits=(0.5 * math.pi, None),
+)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Billiard(Curling):
+    """Billiard (TAXONS): an arm driven by polynomial DMPs hits a ball on a table with two holes."""
+
+    name: ClassVar[str] = "billiard"
+    episode_length: int = 300
+
+    params: ClassVar[table.TableParams] = BILLIARD_TABLE
+    reward_centers: ClassVar[np.ndarray] = np.array([[-1.5, 1.5], [1.5, 1.5]], np.float32)
+    reward_radii: ClassVar[np.ndarray] = np.array([0.4, 0.4], np.float32)
+    can_terminate: ClassVar[bool] = True
+    render_arm: ClassVar[bool] = False
+
+    @property
+    def controller(self) -> PolynomialDMP:
+        return PolynomialDMP(n_joints=2, horizon=self.episode_length, degree=5)
+
+    def done(self, state: table.TableState):
+        d = jnp.linalg.norm(state.ball[None, :] - self.reward_centers, axis=-1)
+        return jnp.any(d <= self.reward_radii)
+
+    def reward(self, state: table.TableState):
+        return area_reward(state.ball, self.reward_centers, self.reward_radii)

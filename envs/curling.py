@@ -1,0 +1,73 @@
+"""Curling (SERENE/STAX): a two-link arm pushes a ball across a 3x3 table towards two goals.
+
+The table, ball and arm physics live in `envs/table.py` (Box2D-style, re-written in jnp). Ball
+radius 0.15, density 1, restitution 0.9, friction 0.9, linear damping 1.1, angular damping 2,
+start (-0.5, 0.2); walls 0.1 thick (inner faces at +-1.45, restitution 0.95); links 1.0 long and
+0.1 wide based at (0, -1.5), joint limits +-0.4 pi and +-0.9 pi, joint speed = clip(action) rad/s.
+500 steps of 1/60 s. Inputs (6): ball x, y, joint angles and speeds; controller 6-5-5-5-2 (genome
+94). Reward areas (0.8, 0.8) r 0.4 and (0.8, -0.8) r 0.2 pay (R - d) / R at the final step. The
+descriptor is the final ball position (grid [-1.35, 1.35]^2). The render shows the arm: it is the
+distractor the thesis discusses.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import ClassVar
+
+import jax.numpy as jnp
+import numpy as np
+
+from envs import table
+from envs.base import area_reward
+from envs.controllers import MLPController
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Curling:
+    """Curling (SERENE/STAX): an arm pushes a ball towards two goal areas, 500 steps."""
+
+    name: ClassVar[str] = "curling"
+    episode_length: int = 500
+
+    params: ClassVar[table.TableParams] = table.TableParams()
+    controller: ClassVar[MLPController] = MLPController((6, 5, 5, 5, 2))
+    descriptor_low: ClassVar[tuple[float, float]] = (-1.35, -1.35)
+    descriptor_high: ClassVar[tuple[float, float]] = (1.35, 1.35)
+    reward_centers: ClassVar[np.ndarray] = np.array([[0.8, 0.8], [0.8, -0.8]], np.float32)
+    reward_radii: ClassVar[np.ndarray] = np.array([0.4, 0.2], np.float32)
+    render_state_size: ClassVar[int] = 4
+    can_terminate: ClassVar[bool] = False
+    y_down: ClassVar[bool] = False
+    render_arm: ClassVar[bool] = True
+
+    def __post_init__(self):
+        if int(self.episode_length) < 1:
+            raise ValueError(f"episode_length={self.episode_length}: must be >= 1")
+        object.__setattr__(self, "_background", self.background_image(64))
+
+    def background_image(self, size: int = 300) -> np.ndarray:
+        return table.table_background(self.params, zip(self.reward_centers, self.reward_radii), size)
+
+    def reset(self) -> table.TableState:
+        return table.table_reset(self.params)
+
+    def step(self, state: table.TableState, action, t=None) -> table.TableState:
+        return table.table_step(self.params, state, action)
+
+    def observe(self, state: table.TableState):
+        return table.table_observation(state)
+
+    def done(self, state: table.TableState):
+        return jnp.bool_(False)
+
+    def descriptor(self, state: table.TableState):
+        return state.ball
+
+    def reward(self, state: table.TableState):
+        return area_reward(state.ball, self.reward_centers, self.reward_radii)
+
+    def render_state(self, state: table.TableState):
+        return jnp.concatenate([state.ball, state.joints])
+
+    def render(self, render_state):
+        return table.table_render(self.params, self._background, render_state, self.render_arm)
