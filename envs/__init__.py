@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 from envs.base import Env, Rollout, evaluate, render_frames, sample_indices
+from envs.billiard import Billiard
+from envs.curling import Curling
 from envs.hardmaze import HardMaze
 
-ENVIRONMENTS = {HardMaze.name: HardMaze}
+ENVIRONMENTS = {cls.name: cls for cls in (HardMaze, Curling, Billiard)}
 
 
 def make_env(name: str, **params) -> Env:
@@ -23,4 +25,4 @@ def make_env(name: str, **params) -> Env:
     return cls(**params)
 
 
-__all__ = ["ENVIRONMENTS", "Env", "HardMaze", "Rollout", "evaluate", "make_env", "render_frames", "sample_indices"]
+__all__ = ["ENVIRONMENTS", "Billiard", "Curling", "Env", "HardMaze", "Rollout", "evaluate", "make_env", "render_frames", "sample_indices"]
