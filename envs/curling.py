@@ -38,6 +38,8 @@ class Curling:
     render_state_size: ClassVar[int] = 4
     can_terminate: ClassVar[bool] = False
     y_down: ClassVar[bool] = False
+    #: The background image spans the whole table, in descriptor coordinates.
+    background_bounds: ClassVar[tuple] = ((-1.5, -1.5), (1.5, 1.5))
     render_arm: ClassVar[bool] = True
 
     def __post_init__(self):

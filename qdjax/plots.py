@@ -29,7 +29,7 @@ def _save(fig, path: Path) -> None:
 
 def draw_background(ax, env) -> None:
     """The static scene in descriptor coordinates, when the environment can draw one."""
-    lo, hi = env.descriptor_low, env.descriptor_high
+    lo, hi = getattr(env, "background_bounds", (env.descriptor_low, env.descriptor_high))
     if hasattr(env, "background_image"):
         y_down = getattr(env, "y_down", False)
         extent = (lo[0], hi[0], hi[1], lo[1]) if y_down else (lo[0], hi[0], lo[1], hi[1])
