@@ -3,10 +3,11 @@ from __future__ import annotations
 
 from envs.base import Env, Rollout, evaluate, render_frames, sample_indices
 from envs.billiard import Billiard
+from envs.collectball import CollectBall
 from envs.curling import Curling
 from envs.hardmaze import HardMaze
 
-ENVIRONMENTS = {cls.name: cls for cls in (HardMaze, Curling, Billiard)}
+ENVIRONMENTS = {cls.name: cls for cls in (HardMaze, Curling, Billiard, CollectBall)}
 
 
 def make_env(name: str, **params) -> Env:
@@ -25,4 +26,4 @@ def make_env(name: str, **params) -> Env:
     return cls(**params)
 
 
-__all__ = ["ENVIRONMENTS", "Billiard", "Curling", "Env", "HardMaze", "Rollout", "evaluate", "make_env", "render_frames", "sample_indices"]
+__all__ = ["ENVIRONMENTS", "Billiard", "CollectBall", "Curling", "Env", "HardMaze", "Rollout", "evaluate", "make_env", "render_frames", "sample_indices"]

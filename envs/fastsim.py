@@ -1,4 +1,5 @@
-"""The fastsim two-wheeled robot: differential drive, lasers and bumpers against `Walls`.
+"""The fastsim two-wheeled robot: differential drive, lasers, bumpers and light sensors
+against `Walls`.
 
 Shared by HardMaze and CollectBall. Kinematics follow libfastsim's `Posture::move` (wheel
 displacements d_l, d_r, rotation about the instantaneous centre), written without its branch on
@@ -98,4 +99,28 @@ def lasers(robot: Robot, walls: Walls, pose: Pose):
     for angle in robot.laser_angles_deg:
         a = pose.theta + math.radians(angle)
         readings.append(ray_distance(walls, pose.x, pose.y, jnp.cos(a), jnp.sin(a), robot.laser_range))
+    return jnp.stack(readings)
+
+
+def light_sensors(walls: Walls, pose: Pose, target_x, target_y, target_on, angles_deg=(20.0, -20.0),
+                  aperture_deg: float = 50.0):
+    """fastsim's light sensors: for each sensor (axis at a relative angle in degrees, the order
+    of `angles_deg`), the distance from the robot's centre to the nearest target that is on, lies
+    within +-aperture/2 of the axis and is in line of sight (no wall crosses the segment from the
+    centre to it), or +inf where no target qualifies. Targets (M,) are points; the aperture test
+    compares the cosine of the bearing with cos(aperture / 2) (bounds included), so a target at
+    the centre itself is seen by every sensor. There is no range limit."""
+    x = jnp.broadcast_to(pose.x, jnp.shape(target_x))
+    y = jnp.broadcast_to(pose.y, jnp.shape(target_x))
+    dx, dy = target_x - x, target_y - y
+    d = jnp.sqrt(dx * dx + dy * dy)
+    inv = 1.0 / jnp.maximum(d, 1e-6)
+    # ray_distance stops at its range: it reads exactly d when no wall is nearer than the target
+    visible = target_on & (ray_distance(walls, x, y, dx * inv, dy * inv, d) >= d)
+    cos_half = math.cos(math.radians(aperture_deg) / 2)
+    readings = []
+    for angle in angles_deg:
+        a = pose.theta + math.radians(angle)
+        inside = dx * jnp.cos(a) + dy * jnp.sin(a) >= d * cos_half
+        readings.append(jnp.min(jnp.where(visible & inside, d, jnp.inf)))
     return jnp.stack(readings)

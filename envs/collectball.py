@@ -1,0 +1,202 @@
+"""CollectBall: the ball-collecting fastsim task of G. Paolo's thesis (Signatures chapter), in jax.numpy.
+
+A 600x600 world (y down) whose walls are the 15-unit border and four thick segments fitted to
+`collectball_arena.pbm` (200x200 px, 3 units per pixel; IoU 1.0 with the bitmap, tested): one
+horizontal wall at y = 301.5 with a gap for x in (381, 522), and two stubs at x = 301.5. The
+HardMaze robot (radius 10, 3 lasers, 2 bumpers) starts at (100, 500) heading 45 degrees; that
+point is also the basket. Six balls lie at (75, 75), (75, 540), (225, 540), (450, 450), (450, 75)
+and (225, 225). A 10-5-5-3 network (genome 93) reads 10 inputs: the lasers (raw, 100 = miss), the
+bumpers, two ball and two basket light sensors (axes at +20 and -20 degrees, aperture 50, line of
+sight required; reading 1 - d / (600 sqrt 2) of the nearest target seen, 0 if none) and a holding
+flag. Its outputs drive the wheels (x 2, clipped to 4) and a grab flag: on (> 0) with empty hands
+it picks the nearest ball whose centre is within 10 of the robot's centre; off (<= 0) while
+holding it releases the ball, which is collected if the robot's centre is within 10 of the basket
+and otherwise dropped where the robot is. Each episode lasts 2000 steps; the reward, paid at the
+end, is the number of balls collected (area 0, the basket, if any, else -1). The ground-truth
+descriptor is the final position / 600.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import ClassVar
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import fastsim, render2d
+from envs.controllers import MLPController
+from envs.geometry import Walls, border_walls, walls_from_segments
+
+WORLD_SIZE = 600.0
+BORDER = 15.0  # the bitmap's 5-px frame
+# Thick segments (x1, y1, x2, y2, half width) in world units, fitted to collectball_arena.pbm by
+# a one-off coordinate search from rough hand guesses that maximised the IoU of their
+# rasterisation (with the border) with the bitmap, at pixel centres and then 6x6-supersampled
+# (which settles the faces on pixel edges); ends inside the frame were set on its inner face.
+# The walls are 3 px (9 units) thick: the horizontal one left and right of its gap, the stub
+# under it and the stub on the bottom border.
+ARENA_WALLS = np.array(
+    [
+        (15.0, 301.5, 381.0, 301.5, 4.5),
+        (522.0, 301.5, 585.0, 301.5, 4.5),
+        (301.5, 298.0, 301.5, 381.0, 4.5),
+        (301.5, 522.0, 301.5, 585.0, 4.5),
+    ],
+    np.float32,
+)
+BALLS = np.array([(75, 75), (75, 540), (225, 540), (450, 450), (450, 75), (225, 225)], np.float32)
+GREEN = (0.0, 1.0, 0.0)
+
+# Ball status: each ball is in exactly one of these at every step.
+ON_FLOOR, HELD, COLLECTED = 0, 1, 2
+
+
+def arena_walls() -> Walls:
+    return border_walls(WORLD_SIZE, BORDER) + walls_from_segments(ARENA_WALLS[:, :4], ARENA_WALLS[:, 4])
+
+
+@flax.struct.dataclass
+class BallState:
+    pose: fastsim.Pose
+    lasers: jax.Array  # (3,) readings at the current pose
+    bumpers: jax.Array  # (2,) left, right, from the last attempted move
+    lights: jax.Array  # (4,) ball sensors (+20, -20 deg), basket sensors (+20, -20 deg)
+    balls: jax.Array  # (6, 2) positions: where it lies, the robot's if held, the basket's if collected
+    status: jax.Array  # (6,) int32: ON_FLOOR, HELD or COLLECTED
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class CollectBall:
+    name: ClassVar[str] = "collectball"
+    episode_length: int = 2000
+    #: x, y, heading in degrees; the basket is the start position, so neither is a parameter.
+    start: ClassVar[tuple[float, float, float]] = (100.0, 500.0, 45.0)
+
+    robot: ClassVar[fastsim.Robot] = fastsim.Robot()
+    controller: ClassVar[MLPController] = MLPController((10, 5, 5, 3))
+    ball_positions: ClassVar[np.ndarray] = BALLS
+    #: A ball is grabbed when its centre is within this distance (inclusive) of the robot's centre,
+    #: as in the original's proximity threshold (which was strict: < 10).
+    grab_radius: ClassVar[float] = 10.0
+    #: A released ball is collected when the robot's centre is within this distance of the basket.
+    basket_radius: ClassVar[float] = 10.0
+    wheel_gain: ClassVar[float] = 2.0  # network output -> wheel displacement, then fastsim's clip to 4
+    light_angles_deg: ClassVar[tuple[float, float]] = (20.0, -20.0)
+    light_aperture_deg: ClassVar[float] = 50.0
+    #: Light readings are 1 - d / light_scale (the world's diagonal): in (0, 1] when seen, 0 if not.
+    light_scale: ClassVar[float] = WORLD_SIZE * math.sqrt(2.0)
+    descriptor_low: ClassVar[tuple[float, float]] = (0.0, 0.0)
+    descriptor_high: ClassVar[tuple[float, float]] = (1.0, 1.0)
+    #: The basket, as the one reward area generic metrics see; the reward itself is a count.
+    reward_centers: ClassVar[np.ndarray] = np.array([[100.0, 500.0]], np.float32)
+    reward_radii: ClassVar[np.ndarray] = np.array([10.0], np.float32)
+    render_state_size: ClassVar[int] = 20  # robot x, y; 6 balls x, y; 6 statuses
+    can_terminate: ClassVar[bool] = False
+    y_down: ClassVar[bool] = True  # image rows grow with the descriptor's y
+    world_size: ClassVar[float] = WORLD_SIZE
+    #: Drawn sizes (world units; a 64x64 pixel is 9.4): everything at least ~1.5 px across so it
+    #: stays visible. The basket is drawn wider than the robot so that a ring shows under it.
+    render_robot_radius: ClassVar[float] = 15.0
+    render_ball_radius: ClassVar[float] = 14.0
+    render_held_radius: ClassVar[float] = 8.0  # a held ball: a red dot on the robot
+    render_basket_radius: ClassVar[float] = 22.0
+
+    def __post_init__(self):
+        if int(self.episode_length) < 1:
+            raise ValueError(f"episode_length={self.episode_length}: must be >= 1")
+        object.__setattr__(self, "walls", arena_walls())
+        object.__setattr__(self, "_background", self.background_image(64))
+        object.__setattr__(self, "_grid", render2d.pixel_centers((0.0, 0.0), (WORLD_SIZE, WORLD_SIZE)))
+
+    @property
+    def basket(self) -> np.ndarray:
+        return self.reward_centers[0]
+
+    def background_image(self, size: int = 600) -> np.ndarray:
+        """The static scene (size, size, 3) for plots: walls and the basket; row 0 is y = 0."""
+        disks = [(tuple(self.basket), self.render_basket_radius, GREEN)]
+        return render2d.static_background(self.walls, WORLD_SIZE, disks, size=size, supersample=4 if size <= 128 else 2)
+
+    def _lights(self, pose: fastsim.Pose, balls, status):
+        angles, aperture = self.light_angles_deg, self.light_aperture_deg
+        ball_d = fastsim.light_sensors(self.walls, pose, balls[:, 0], balls[:, 1], status == ON_FLOOR, angles, aperture)
+        b = jnp.asarray(self.basket)
+        basket_d = fastsim.light_sensors(self.walls, pose, b[:1], b[1:], jnp.ones(1, bool), angles, aperture)
+        d = jnp.concatenate([ball_d, basket_d])
+        return jnp.where(jnp.isfinite(d), 1.0 - d / self.light_scale, 0.0)
+
+    def reset(self) -> BallState:
+        x, y, heading = self.start
+        pose = fastsim.Pose(jnp.float32(x), jnp.float32(y), jnp.deg2rad(jnp.float32(heading)))
+        balls = jnp.asarray(self.ball_positions)
+        status = jnp.zeros(len(self.ball_positions), jnp.int32)
+        return BallState(pose, fastsim.lasers(self.robot, self.walls, pose), jnp.zeros(2, jnp.float32),
+                         self._lights(pose, balls, status), balls, status)
+
+    def step(self, state: BallState, action, t=None) -> BallState:
+        """Move; then, at the new pose, release (grab off) or grab (grab on, hands empty); then
+        sense. A held ball sits at the robot's centre, a collected one at the basket."""
+        pose, bumpers = fastsim.move(self.robot, self.walls, state.pose, action[:2] * self.wheel_gain)
+        pos = jnp.stack([pose.x, pose.y])
+        grab = action[2] > 0
+        status = state.status
+        held = status == HELD
+        # release: only with the grab off, so it never coincides with a grab
+        in_basket = jnp.linalg.norm(pos - jnp.asarray(self.basket)) <= self.basket_radius
+        status = jnp.where(held & ~grab, jnp.where(in_basket, COLLECTED, ON_FLOOR), status)
+        # grab: the nearest ball on the floor within the radius, if the hands were empty
+        d = jnp.linalg.norm(state.balls - pos, axis=-1)
+        reachable = (status == ON_FLOOR) & (d <= self.grab_radius)
+        nearest = jnp.argmin(jnp.where(reachable, d, jnp.inf))
+        take = grab & ~jnp.any(held) & jnp.any(reachable)
+        status = jnp.where(take & (jnp.arange(status.shape[0]) == nearest), HELD, status)
+        # a ball held during the move is where the robot is now (also if just released)
+        balls = jnp.where((held | (status == HELD))[:, None], pos, state.balls)
+        balls = jnp.where((status == COLLECTED)[:, None], jnp.asarray(self.basket), balls)
+        return BallState(pose, fastsim.lasers(self.robot, self.walls, pose), bumpers,
+                         self._lights(pose, balls, status), balls, status)
+
+    def observe(self, state: BallState):
+        holding = jnp.any(state.status == HELD).astype(jnp.float32)
+        return jnp.concatenate([state.lasers, state.bumpers, state.lights, holding[None]])
+
+    def done(self, state: BallState):
+        return jnp.bool_(False)
+
+    def position(self, state: BallState):
+        return jnp.stack([state.pose.x, state.pose.y])
+
+    def descriptor(self, state: BallState):
+        return self.position(state) / WORLD_SIZE
+
+    def collected(self, state: BallState):
+        return jnp.sum(state.status == COLLECTED).astype(jnp.float32)
+
+    def reward(self, state: BallState):
+        """(number of balls collected, 0 if any was, else -1)."""
+        n = self.collected(state)
+        return n, jnp.where(n > 0, 0, -1).astype(jnp.int32)
+
+    def render_state(self, state: BallState):
+        return jnp.concatenate([self.position(state), state.balls.reshape(-1), state.status.astype(jnp.float32)])
+
+    def render(self, render_state):
+        """Walls black, basket green, balls on the floor red, robot blue with a red dot while it
+        holds a ball; collected balls are not drawn."""
+        n = len(self.ball_positions)
+        pixel = WORLD_SIZE / self._background.shape[0]
+        pos = render_state[:2]
+        balls = render_state[2 : 2 + 2 * n].reshape(n, 2)
+        status = render_state[2 + 2 * n : 2 + 3 * n]
+        grid = jnp.asarray(self._grid)
+        on_floor = jnp.abs(status - ON_FLOOR) < 0.5
+        ball_cov = jax.vmap(lambda c: render2d.disk(grid, c, self.render_ball_radius, pixel))(balls)
+        floor_cov = jnp.max(jnp.where(on_floor[:, None, None], ball_cov, 0.0), axis=0)
+        img = render2d.paint(jnp.asarray(self._background), floor_cov, render2d.RED)
+        img = render2d.paint(img, render2d.disk(grid, pos, self.render_robot_radius, pixel), render2d.BLUE)
+        holding = jnp.any(jnp.abs(status - HELD) < 0.5)
+        dot = render2d.disk(grid, pos, self.render_held_radius, pixel)
+        return render2d.paint(img, jnp.where(holding, dot, 0.0), render2d.RED)
