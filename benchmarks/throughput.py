@@ -5,7 +5,8 @@ generation inside a compiled chunk (200 genomes x 2000 steps, novelty against an
 for 500,000 evaluations, selection and archive update included), and optionally a whole NS run.
 Prints a table and writes JSON (default benchmarks/results/throughput_<device>.json).
 
-  python benchmarks/throughput.py                       # CPU-sized defaults
+  python benchmarks/throughput.py                       # CPU-sized defaults, HardMaze
+  python benchmarks/throughput.py --env all --generation-steps 0   # rollouts of every env
   python benchmarks/throughput.py --batches 200,32768,65536 --full-run 500000   # on a GPU
 """
 from __future__ import annotations
@@ -102,7 +103,7 @@ def full_run_row(env_name: str, budget: int, seeds: int):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", default="hardmaze")
+    p.add_argument("--env", default="hardmaze", help="comma-separated environments, or 'all' (rollout rows)")
     p.add_argument("--batches", default="200,1024,4096")
     p.add_argument("--unroll", default="1")
     p.add_argument("--repeats", type=int, default=5)
@@ -116,11 +117,15 @@ def main(argv=None):
     device = device_name()
     print(f"device: {device}  jax {jax.__version__}")
     print(f"{'kind':<14} {'env':<10} {'batch':>7} {'unroll':>6} {'ms/call':>10} {'evals/s':>12} {'env steps/s':>12}")
-    rows = rollout_rows(a.env, [int(b) for b in a.batches.split(",")], [int(u) for u in a.unroll.split(",")], a.repeats)
+    env_names = sorted(envs.ENVIRONMENTS) if a.env == "all" else a.env.split(",")
+    rows = []
+    for name in env_names:
+        rows += rollout_rows(name, [int(b) for b in a.batches.split(",")], [int(u) for u in a.unroll.split(",")], a.repeats)
+    # Whole-search rows are for the first environment named (HardMaze by default).
     if a.generation_steps:
-        rows.append(report(generation_row(a.env, a.generation_budget, a.generation_steps, a.repeats)))
+        rows.append(report(generation_row(env_names[0], a.generation_budget, a.generation_steps, a.repeats)))
     if a.full_run:
-        rows.append(report(full_run_row(a.env, a.full_run, a.full_run_seeds)))
+        rows.append(report(full_run_row(env_names[0], a.full_run, a.full_run_seeds)))
     out = Path(a.out) if a.out else Path(__file__).parent / "results" / f"throughput_{jax.devices()[0].platform}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"device": device, "jax": jax.__version__, "rows": rows}, indent=2))
