@@ -6,8 +6,9 @@ from envs.billiard import Billiard
 from envs.collectball import CollectBall
 from envs.curling import Curling
 from envs.hardmaze import HardMaze
+from envs.redundant_arm import RedundantArm
 
-ENVIRONMENTS = {cls.name: cls for cls in (HardMaze, Curling, Billiard, CollectBall)}
+ENVIRONMENTS = {cls.name: cls for cls in (HardMaze, Curling, Billiard, RedundantArm, CollectBall)}
 
 
 def make_env(name: str, **params) -> Env:
@@ -26,4 +27,4 @@ def make_env(name: str, **params) -> Env:
     return cls(**params)
 
 
-__all__ = ["ENVIRONMENTS", "Billiard", "CollectBall", "Curling", "Env", "HardMaze", "Rollout", "evaluate", "make_env", "render_frames", "sample_indices"]
+__all__ = ["ENVIRONMENTS", "Billiard", "CollectBall", "Curling", "Env", "HardMaze", "RedundantArm", "Rollout", "evaluate", "make_env", "render_frames", "sample_indices"]
