@@ -121,11 +121,12 @@ def main(argv=None):
     rows = []
     for name in env_names:
         rows += rollout_rows(name, [int(b) for b in a.batches.split(",")], [int(u) for u in a.unroll.split(",")], a.repeats)
-    # Whole-search rows are for the first environment named (HardMaze by default).
+    # Whole-search rows are for HardMaze when it is among them, else the first environment named.
+    search_env = "hardmaze" if "hardmaze" in env_names else env_names[0]
     if a.generation_steps:
-        rows.append(report(generation_row(env_names[0], a.generation_budget, a.generation_steps, a.repeats)))
+        rows.append(report(generation_row(search_env, a.generation_budget, a.generation_steps, a.repeats)))
     if a.full_run:
-        rows.append(report(full_run_row(env_names[0], a.full_run, a.full_run_seeds)))
+        rows.append(report(full_run_row(search_env, a.full_run, a.full_run_seeds)))
     out = Path(a.out) if a.out else Path(__file__).parent / "results" / f"throughput_{jax.devices()[0].platform}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"device": device, "jax": jax.__version__, "rows": rows}, indent=2))

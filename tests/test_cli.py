@@ -156,3 +156,14 @@ def test_resume_continues_a_checkpointed_run(tmp_path, monkeypatch):
     assert resumed["coverage"] == fresh["coverage"]
     with np.load(out / "archive_seed0.npz") as a, np.load(tmp_path / "fresh" / "archive_seed0.npz") as b:
         np.testing.assert_array_equal(a["genome"], b["genome"])
+
+
+@pytest.mark.parametrize("env_name", ["curling", "billiard", "redundant_arm", "collectball"])
+def test_every_algorithm_family_runs_on_every_env_through_the_cli(capsys, tmp_path, env_name):
+    for algo in ("ns", "rs"):
+        out = tmp_path / f"{algo}_{env_name}"
+        code, stdout, err = run_cli(capsys, "run", algo, env_name, "--out", str(out), "--no-plots", "--budget", "60",
+                                    "--set", "pop_size=10", "--set", "env.episode_length=20", "--no-progress")
+        assert code == 0, err
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["evaluations"] == [60] and 0 < summary["coverage"][0] <= 100
