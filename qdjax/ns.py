@@ -23,6 +23,7 @@ from envs.base import evaluate
 from qdjax import archive as archive_lib
 from qdjax import descriptors, genome, grid, novelty
 from qdjax.config import check_choice, check_int, fail
+from qdjax.population import Individuals, Progress, concat, empty_progress, take, top_indices
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,48 +88,6 @@ class NSConfig:
 
 
 @flax.struct.dataclass
-class Individuals:
-    """A batch of evaluated genomes (leading axis n)."""
-
-    genome: jax.Array  # (n, genome_size)
-    descriptor: jax.Array  # (n, d) in the search's descriptor space
-    point: jax.Array  # (n, D) ground-truth descriptor of the final state
-    reward: jax.Array  # (n,)
-    area: jax.Array  # (n,) reward area, -1 for none
-
-
-@flax.struct.dataclass
-class Progress:
-    """Counters every search keeps: exploration coverage, rewards found, evaluations spent."""
-
-    coverage_grid: jax.Array  # (bins**D,) cells reached by the final points of evaluations
-    max_reward: jax.Array  # (A,) best reward seen in each reward area (0 if none)
-    rewarded: jax.Array  # (A,) evaluations that earned a reward in each area
-    evaluations: jax.Array
-
-    def record(self, env, batch: Individuals, mask) -> "Progress":
-        n_areas = len(env.reward_radii)
-        in_area = (batch.area[:, None] == jnp.arange(n_areas)[None, :]) & mask[:, None]
-        best = jnp.max(jnp.where(in_area, batch.reward[:, None], 0.0), axis=0)
-        return Progress(
-            coverage_grid=grid.mark(self.coverage_grid, batch.point, mask, env.descriptor_low, env.descriptor_high),
-            max_reward=jnp.maximum(self.max_reward, best),
-            rewarded=self.rewarded + in_area.sum(0, dtype=jnp.int32),
-            evaluations=self.evaluations + mask.sum(dtype=jnp.int32),
-        )
-
-
-def empty_progress(env) -> Progress:
-    n_areas = len(env.reward_radii)
-    return Progress(
-        coverage_grid=grid.empty_grid(len(env.descriptor_low)),
-        max_reward=jnp.zeros((n_areas,), jnp.float32),
-        rewarded=jnp.zeros((n_areas,), jnp.int32),
-        evaluations=jnp.int32(0),
-    )
-
-
-@flax.struct.dataclass
 class NSState:
     key: jax.Array
     population: Individuals
@@ -142,24 +101,11 @@ class NSState:
 class Metrics:
     evaluations: jax.Array
     coverage: jax.Array  # % of the grid reached by exploration evaluations
+    coverage_all: jax.Array  # % of the grid reached by all evaluations
     archive_size: jax.Array
     mean_novelty: jax.Array
     max_reward: jax.Array  # (A,)
     rewarded: jax.Array  # (A,)
-
-
-def take(batch, idx):
-    return jax.tree.map(lambda x: x[idx], batch)
-
-
-def concat(a, b):
-    return jax.tree.map(lambda x, y: jnp.concatenate([x, y]), a, b)
-
-
-def top_indices(scores, mask, n: int):
-    """Indices of the n best masked-in scores (masked-out entries last), and whether each is valid."""
-    idx = jax.lax.top_k(jnp.where(mask, scores, -jnp.inf), n)[1]
-    return idx, mask[idx]
 
 
 class NoveltySearch:
@@ -203,39 +149,49 @@ class NoveltySearch:
             generation=jnp.int32(0),
         )
 
-    def step(self, state: NSState) -> tuple[NSState, Metrics]:
+    def breed(self, key, population: Individuals):
+        """Offspring genomes (lambda, n): m mutants per parent, or fresh genomes for random search."""
         c = self.config
-        key, k_gen, k_desc, k_arch = jax.random.split(state.key, 4)
-        lam = c.offspring_size
-        remaining = c.budget - state.progress.evaluations
-        valid = jnp.arange(lam) < remaining
-
         if c.search == "random":
-            offspring = self.evaluate(k_desc, self._random_genomes(k_gen, lam))
-            chosen, chosen_ok = top_indices(jax.random.uniform(k_arch, (lam,)), valid, c.archive_per_gen)
-            population, pop_novelty = offspring, jnp.zeros((c.pop_size,), jnp.float32)
-        else:
-            parents = jnp.repeat(state.population.genome, c.offspring_per_parent, axis=0)
-            children = genome.mutate(k_gen, parents, c.sigma, c.gene_prob, c.agent_prob, (c.genome_low, c.genome_high))
-            offspring = self.evaluate(k_desc, children)
-            candidates = concat(state.population, offspring)
-            cand_mask = jnp.concatenate([jnp.ones((c.pop_size,), bool), valid])
-            reference = jnp.concatenate([candidates.descriptor, state.archive.data.descriptor])
-            ref_mask = jnp.concatenate([cand_mask, state.archive.mask])
-            nov = novelty.knn_novelty(candidates.descriptor, reference, ref_mask, c.k)
-            if c.archive_policy == "random":
-                arch_scores = jax.random.uniform(k_arch, (lam,))
-            else:
-                arch_scores = nov[c.pop_size :]
-            chosen, chosen_ok = top_indices(arch_scores, valid, c.archive_per_gen)
-            survivors, _ = top_indices(nov, cand_mask, c.pop_size)
-            population, pop_novelty = take(candidates, survivors), nov[survivors]
+            return self._random_genomes(key, c.offspring_size)
+        parents = jnp.repeat(population.genome, c.offspring_per_parent, axis=0)
+        return genome.mutate(key, parents, c.sigma, c.gene_prob, c.agent_prob, (c.genome_low, c.genome_high))
 
+    def select(self, key, population: Individuals, offspring: Individuals, valid, archive, extra_reference=None):
+        """Novelty of parents and offspring against parents + offspring + archive (+ an extra
+        masked reference set, e.g. SERENE's reward archive), the offspring to archive, and the
+        survivors. Returns (survivor indices into parents ++ offspring, their novelty,
+        archive picks and whether each pick is valid)."""
+        c = self.config
+        m = population.genome.shape[0]
+        lam = offspring.genome.shape[0]
+        if c.search == "random":
+            picks, picks_ok = top_indices(jax.random.uniform(key, (lam,)), valid, c.archive_per_gen)
+            return m + jnp.arange(c.pop_size), jnp.zeros((c.pop_size,), jnp.float32), picks, picks_ok
+        candidates = concat(population, offspring)
+        cand_mask = jnp.concatenate([jnp.ones((m,), bool), valid])
+        refs, ref_masks = [candidates.descriptor, archive.data.descriptor], [cand_mask, archive.mask]
+        if extra_reference is not None:
+            refs.append(extra_reference[0])
+            ref_masks.append(extra_reference[1])
+        nov = novelty.knn_novelty(candidates.descriptor, jnp.concatenate(refs), jnp.concatenate(ref_masks), c.k)
+        arch_scores = jax.random.uniform(key, (lam,)) if c.archive_policy == "random" else nov[m:]
+        picks, picks_ok = top_indices(arch_scores, valid, c.archive_per_gen)
+        survivors, _ = top_indices(nov, cand_mask, c.pop_size)
+        return survivors, nov[survivors], picks, picks_ok
+
+    def step(self, state: NSState) -> tuple[NSState, Metrics]:
+        """One generation; the last one of a run evaluates only what is left of the budget."""
+        c = self.config
+        key, k_gen, k_desc, k_sel = jax.random.split(state.key, 4)
+        valid = jnp.arange(c.offspring_size) < c.budget - state.progress.evaluations
+        offspring = self.evaluate(k_desc, self.breed(k_gen, state.population))
+        survivors, nov, picks, picks_ok = self.select(k_sel, state.population, offspring, valid, state.archive)
         new_state = NSState(
             key=key,
-            population=population,
-            novelty=pop_novelty,
-            archive=archive_lib.add(state.archive, take(offspring, chosen), chosen_ok),
+            population=take(concat(state.population, offspring), survivors),
+            novelty=nov,
+            archive=archive_lib.add(state.archive, take(offspring, picks), picks_ok),
             progress=state.progress.record(self.env, offspring, valid),
             generation=state.generation + 1,
         )
@@ -246,6 +202,7 @@ class NoveltySearch:
         return Metrics(
             evaluations=p.evaluations,
             coverage=grid.coverage(p.coverage_grid),
+            coverage_all=grid.coverage(p.all_grid),
             archive_size=state.archive.count,
             mean_novelty=state.novelty.mean(),
             max_reward=p.max_reward,

@@ -250,20 +250,38 @@ def archive_arrays(archive, seed_index: int) -> dict[str, np.ndarray]:
     return {k: np.asarray(v)[seed_index, :n] for k, v in fields.items()}
 
 
+AREA_FIELDS = ("max_reward", "rewarded")  # metrics with one value per reward area
+
+
+def metrics_table(history: History, seeds) -> tuple[list[str], list[list]]:
+    """Long-format rows (seed, step, every metric; vectors spread over columns)."""
+    fields = list(history.arrays)
+    header, columns = ["seed", "step"], []
+    for name in fields:
+        a = history.arrays[name]
+        if a.ndim == 2:
+            header.append(name)
+            columns.append((name, None))
+        else:
+            for i in range(a.shape[2]):
+                header.append(f"{name}_area{i}" if name in AREA_FIELDS else f"{name}_{i}")
+                columns.append((name, i))
+    rows = []
+    for s_idx, seed in enumerate(seeds):
+        for t in range(history.steps + 1):
+            row = [seed, t]
+            for name, i in columns:
+                v = history.arrays[name][s_idx, t] if i is None else history.arrays[name][s_idx, t, i]
+                row.append(int(v) if np.issubdtype(np.asarray(v).dtype, np.integer) else f"{float(v):.6g}")
+            rows.append(row)
+    return header, rows
+
+
 def write_results(out: Path, env, algo, config, state, history: History, wall: float, compile_seconds: float, plots: bool):
     seeds = config["seeds"]
     n_areas = len(env.reward_radii)
     h = history.arrays
-    header = ["seed", "step", "evaluations", "coverage", "archive_size", "mean_novelty"]
-    header += [f"max_reward_area{a}" for a in range(n_areas)] + [f"rewarded_area{a}" for a in range(n_areas)]
-    rows = []
-    for i, seed in enumerate(seeds):
-        for t in range(history.steps + 1):
-            rows.append([seed, t, int(h["evaluations"][i, t]), f"{h['coverage'][i, t]:.4f}", int(h["archive_size"][i, t]),
-                         f"{h['mean_novelty'][i, t]:.6g}"]
-                        + [f"{h['max_reward'][i, t, a]:.6g}" for a in range(n_areas)]
-                        + [int(h["rewarded"][i, t, a]) for a in range(n_areas)])
-    qio.write_csv(out / "metrics.csv", header, rows)
+    qio.write_csv(out / "metrics.csv", *metrics_table(history, seeds))
 
     files = ["config.json", "metrics.csv", CHECKPOINT]
     archives = algo.archives(state)
@@ -278,6 +296,9 @@ def write_results(out: Path, env, algo, config, state, history: History, wall: f
         files += qplots.write_run_plots(out, env, config, history, {n: [archive_arrays(a, i) for i in range(len(seeds))]
                                                                    for n, a in archives.items()})
     evaluations = h["evaluations"][:, -1]
+    rewarded = h["rewarded"][:, -1]  # (S, A)
+    split = {"none": [round(float(1 - r.sum() / e), 6) for r, e in zip(rewarded, evaluations)]}
+    split.update({str(a): [round(float(r[a] / e), 6) for r, e in zip(rewarded, evaluations)] for a in range(n_areas)})
     summary = {
         "algo": config["algo"],
         "env": config["env"],
@@ -285,9 +306,11 @@ def write_results(out: Path, env, algo, config, state, history: History, wall: f
         "seeds": seeds,
         "coverage": [round(float(c), 4) for c in h["coverage"][:, -1]],
         "coverage_mean": round(float(h["coverage"][:, -1].mean()), 4),
+        "coverage_all": [round(float(c), 4) for c in h["coverage_all"][:, -1]],
         "evaluations": [int(e) for e in evaluations],
         "archive_size": [int(a) for a in h["archive_size"][:, -1]],
         "max_reward": {str(a): [round(float(r), 6) for r in h["max_reward"][:, -1, a]] for a in range(n_areas)},
+        "budget_split": split,
         "wall_seconds": round(wall, 3),
         "compile_seconds": round(compile_seconds, 3),
         "evals_per_second": round(float(evaluations.sum()) / wall, 2),
