@@ -6,9 +6,10 @@ from envs.billiard import Billiard
 from envs.collectball import CollectBall
 from envs.curling import Curling
 from envs.hardmaze import HardMaze
+from envs.point2d import Point2D
 from envs.redundant_arm import RedundantArm
 
-ENVIRONMENTS = {cls.name: cls for cls in (HardMaze, Curling, Billiard, RedundantArm, CollectBall)}
+ENVIRONMENTS = {cls.name: cls for cls in (HardMaze, Curling, Billiard, RedundantArm, CollectBall, Point2D)}
 
 
 def make_env(name: str, **params) -> Env:
@@ -27,4 +28,4 @@ def make_env(name: str, **params) -> Env:
     return cls(**params)
 
 
-__all__ = ["ENVIRONMENTS", "Billiard", "CollectBall", "Curling", "Env", "HardMaze", "RedundantArm", "Rollout", "evaluate", "make_env", "render_frames", "sample_indices"]
+__all__ = ["ENVIRONMENTS", "Billiard", "CollectBall", "Curling", "Env", "HardMaze", "Point2D", "RedundantArm", "Rollout", "evaluate", "make_env", "render_frames", "sample_indices"]

@@ -12,6 +12,7 @@ from typing import Any, Callable
 
 from qdjax.config import parse_overrides
 from qdjax.ns import NoveltySearch, NSConfig
+from qdjax.serene import Serene, SereneConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,6 +34,8 @@ REGISTRY: dict[str, Entry] = {
         Entry("rns", "NS with a random 10-D descriptor per genome", NoveltySearch, NSConfig, {"descriptor": "random"}),
         Entry("rs", "Random search: a fresh random population each generation, random archive",
               NoveltySearch, NSConfig, {"search": "random"}),
+        Entry("serene", "SERENE: NS exploration + elitist emitters on the rewards found, alternating chunks",
+              Serene, SereneConfig),
     ]
 }
 ALIASES = {"rnd": "rs"}

@@ -47,3 +47,22 @@ def add(archive: Archive, items, mask) -> Archive:
     data = jax.tree.map(lambda buf, x: buf.at[target].set(x.astype(buf.dtype), mode="drop"), archive.data, items)
     n_fit = fits.sum(dtype=jnp.int32)
     return Archive(data=data, count=archive.count + n_fit, dropped=archive.dropped + mask.sum(dtype=jnp.int32) - n_fit)
+
+
+def add_keep_best(archive: Archive, items, mask, score) -> Archive:
+    """Append like `add`; when the archive is full, keep the `capacity` entries of highest
+    `score(data)` among the old and the new ones (order is then not preserved). This is the
+    reward archive's overflow policy: it never loses a better genome to a worse one."""
+    mask = jnp.asarray(mask, bool)
+    n_new = mask.sum(dtype=jnp.int32)
+    fits = archive.count + n_new <= archive.capacity
+
+    def keep_best(_):
+        pool = jax.tree.map(lambda a, b: jnp.concatenate([a, b.astype(a.dtype)]), archive.data, items)
+        valid = jnp.concatenate([archive.mask, mask])
+        s = jnp.where(valid, score(pool), -jnp.inf)
+        idx = jax.lax.top_k(s, archive.capacity)[1]
+        return Archive(data=jax.tree.map(lambda x: x[idx], pool), count=jnp.int32(archive.capacity),
+                       dropped=archive.dropped + archive.count + n_new - archive.capacity)
+
+    return jax.lax.cond(fits, lambda _: add(archive, items, mask), keep_best, None)

@@ -127,7 +127,8 @@ class Runner:
         """Run the remaining steps; `on_chunk(state, history)` is called after each chunk."""
         compiled = self._compile(state)
         self.latest = (state, history)
-        while history.steps < self.algo.n_steps:
+        budget = self.algo.config.budget
+        while history.steps < self.algo.n_steps and history.final("evaluations").min() < budget:
             n = min(self.chunk_steps, self.algo.n_steps - history.steps)
             new_state, metrics = compiled(state, jnp.int32(n))
             history = history.extend(jax.tree.map(np.asarray, metrics), n)
