@@ -44,7 +44,7 @@ class SereneConfig(NSConfig):
     parallel_emitters: int = 0  # E; 0 = automatic: 1 on a CPU, 8 on an accelerator
     max_emitters: int = 128  # capacity of the emitter set
     max_candidates: int = 256  # capacity of the candidate buffer
-    reward_archive_capacity: int = 0  # 0 = automatic: min(budget, 20000)
+    reward_archive_capacity: int = 0  # 0 = automatic: min(budget, 5000); when full the best are kept
     scheduler: str = "alternating"
     explore_prob: float = 0.5  # scheduler="fixed"
     ucb_c: float = 1.0  # scheduler="ucb"
@@ -72,7 +72,7 @@ class SereneConfig(NSConfig):
         e = self.parallel_emitters or (1 if jax.default_backend() == "cpu" else 8)
         if e > self.max_emitters:
             fail("parallel_emitters", e, f"must be <= max_emitters ({self.max_emitters})")
-        cap = self.reward_archive_capacity or min(self.budget, 20_000)
+        cap = self.reward_archive_capacity or min(self.budget, 5_000)
         return dataclasses.replace(self, parallel_emitters=e, reward_archive_capacity=cap)
 
 
@@ -298,7 +298,7 @@ class Serene:
         nov = jnp.where(s.reward_archive.count > 0, nov, 0.0)  # empty archive: improvement alone
         ranks = pareto_ranks(jnp.stack([nov, e.improvement], -1), available)
         order = jnp.lexsort((jax.random.uniform(key, ranks.shape), ranks))
-        return order[:n], available[order[:n]]
+        return order[:n].astype(jnp.int32), available[order[:n]]
 
     def _run_emitters(self, s: SereneState, left):
         c, e = self.config, self.config.parallel_emitters
@@ -316,7 +316,11 @@ class Serene:
             n_set = st.emitters.active.shape[0]
             slotted = jnp.zeros((n_set,), bool).at[jnp.where(slots >= 0, slots, n_set)].set(True, mode="drop")
             free = slots < 0
-            picks, picks_ok = self._choose(k_choose, st, st.emitters.active & ~slotted, e)
+            available = st.emitters.active & ~slotted
+            # Choosing costs a novelty pass over the set: only when a slot can be filled.
+            picks, picks_ok = jax.lax.cond(
+                jnp.any(free) & jnp.any(available), lambda: self._choose(k_choose, st, available, e),
+                lambda: (jnp.zeros((e,), jnp.int32), jnp.zeros((e,), bool)))
             j = jnp.clip(jnp.cumsum(free) - 1, 0, e - 1)  # the j-th free slot takes the j-th pick
             new_slot = jnp.where(free, jnp.where(picks_ok[j], picks[j], -1), slots)
             fresh = free & (new_slot >= 0)

@@ -1,0 +1,119 @@
+"""SERENE end to end: exact budgets, chunks never exceeded, NS when there is no reward, seeds
+under vmap, one emitter at a time for E = 1 and several for E > 1, and the thesis' claim that
+exploitation improves on NS's rewards."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+import qdjax
+from qdjax.run import run_search
+
+SMALL = dict(pop_size=20, chunk_size=120, max_emitters=16, max_candidates=32, sigma=0.3)  # lambda = 40: 3 generations per chunk
+
+
+@pytest.fixture(scope="module")
+def point():
+    return envs.make_env("point2d")
+
+
+def run_steps(algo, key, n):
+    init, step = jax.jit(algo.init), jax.jit(algo.step)
+    s = init(key)
+    out = []
+    for _ in range(n):
+        s, m = step(s)
+        out.append(jax.tree.map(np.asarray, m))
+    return s, out
+
+
+def test_budget_is_exact_and_chunks_are_never_exceeded(point):
+    algo = qdjax.make("serene", point, budget=2000, **SMALL)
+    explore, exploit = jax.jit(algo.explore), jax.jit(algo.exploit)
+    s = jax.jit(algo.init)(jax.random.key(0))
+    exploited = 0
+    for _ in range(40):
+        before = int(s.progress.evaluations)
+        s = explore(s)
+        assert int(s.progress.evaluations) - before <= 120
+        if bool(algo.has_work(s)):
+            before = int(s.progress.evaluations)
+            could_bootstrap = 2000 - before >= algo.config.bootstrap_cost
+            running = bool(s.emitters.active.any()) and before < 2000
+            s = exploit(s)
+            used = int(s.progress.evaluations) - before
+            assert used <= 120
+            assert used > 0 or not (could_bootstrap or running)
+            exploited += used
+    assert int(s.progress.evaluations) == 2000 and exploited > 500
+    assert int(s.emitters.active.sum()) > 0 and int(s.reward_archive.count) > 0
+
+
+def test_run_spends_the_budget_exactly_for_every_scheduler(point):
+    for scheduler in ("alternating", "fixed", "time", "ucb"):
+        algo = qdjax.make("serene", point, budget=1500, scheduler=scheduler, **SMALL)
+        _, history, _ = run_search(algo, [0, 1])
+        assert history.final("evaluations").tolist() == [1500, 1500], scheduler
+        assert history.final("exploit_chunks").min() > 0, scheduler
+
+
+def test_without_reward_serene_is_ns_generation_for_generation():
+    env = envs.make_env("hardmaze", episode_length=60)  # no reward area within 60 steps of the start
+    serene = qdjax.make("serene", env, budget=20 + 6 * 40, **SMALL)
+    ns = qdjax.make("ns", env, budget=20 + 6 * 40, pop_size=20, sigma=SMALL["sigma"])
+    key = jax.random.key(3)
+    s, metrics = run_steps(serene, key, 2)  # 2 chunks = 6 generations
+    n, _ = run_steps(ns, key, 6)
+    assert all(int(m.exploit_chunks) == 0 for m in metrics) and int(s.reward_archive.count) == 0
+    np.testing.assert_array_equal(np.asarray(s.population.genome), np.asarray(n.population.genome))
+    assert int(s.archive.count) == int(n.archive.count) == 30
+    np.testing.assert_array_equal(np.asarray(s.archive.data.genome[:30]), np.asarray(n.archive.data.genome[:30]))
+    np.testing.assert_array_equal(np.asarray(s.progress.coverage_grid), np.asarray(n.progress.coverage_grid))
+
+
+def test_vmap_over_seeds_equals_separate_runs(point):
+    algo = qdjax.make("serene", point, budget=1500, parallel_emitters=2, **SMALL)
+    seeds = [5, 6]
+    keys = jax.vmap(jax.random.key)(jnp.asarray(seeds, jnp.uint32))
+    batched = jax.jit(jax.vmap(algo.init))(keys)
+    vstep = jax.jit(jax.vmap(algo.step))
+    for _ in range(4):
+        batched, _ = vstep(batched)
+    for i, seed in enumerate(seeds):
+        single, _ = run_steps(algo, jax.random.key(seed), 4)
+        assert int(batched.progress.evaluations[i]) == int(single.progress.evaluations)
+        assert int(batched.reward_archive.count[i]) == int(single.reward_archive.count)
+        np.testing.assert_allclose(np.asarray(batched.population.genome[i]), np.asarray(single.population.genome), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(batched.emitters.improvement[i]), np.asarray(single.emitters.improvement),
+                                   atol=1e-5)
+        np.testing.assert_allclose(np.asarray(batched.progress.max_reward[i]), np.asarray(single.progress.max_reward),
+                                   atol=1e-6)
+
+
+def test_one_emitter_at_a_time_with_e1_and_several_with_e4(point):
+    """Run the emitter phase of a chunk on a state holding several emitters: with E = 1 only one
+    of them advances (another only if the first stagnates), with E = 4 four advance together."""
+    for e, want in ((1, 1), (4, 4)):
+        algo = qdjax.make("serene", point, budget=20000, parallel_emitters=e, **SMALL)
+        s, _ = run_steps(algo, jax.random.key(1), 8)
+        assert int(s.emitters.active.sum()) >= 4
+        s = s.replace(candidates=s.candidates.replace(valid=jnp.zeros_like(s.candidates.valid)))
+        before = np.asarray(s.emitters.steps)
+        after_state = jax.jit(algo._run_emitters)(s, jnp.int32(120))
+        advanced = int((np.asarray(after_state.emitters.steps) != before).sum())
+        stopped = int(after_state.counts.terminated) - int(s.counts.terminated)
+        assert want <= advanced <= want + stopped, (e, advanced, stopped)
+        assert int(after_state.progress.evaluations) - int(s.progress.evaluations) == 120
+
+
+def test_emitters_climb_to_the_centre_of_a_reward_area(point):
+    """On the smooth toy problem the elitist emitters reach the centre of the area NS found."""
+    serene = qdjax.make("serene", point, budget=6000)
+    ns = qdjax.make("ns", point, budget=6000)
+    _, hs, _ = run_search(serene, [0, 1, 2])
+    _, hn, _ = run_search(ns, [0, 1, 2])
+    assert hs.final("max_reward")[:, 0].min() > 0.97
+    assert hs.final("rewarded")[:, 0].sum() > 5 * hn.final("rewarded")[:, 0].sum()  # budget goes to the area
