@@ -11,6 +11,7 @@ import dataclasses
 from typing import Any, Callable
 
 from qdjax.config import parse_overrides
+from qdjax.me import MAPElites, MEConfig
 from qdjax.ns import NoveltySearch, NSConfig
 from qdjax.serene import Serene, SereneConfig
 
@@ -36,6 +37,10 @@ REGISTRY: dict[str, Entry] = {
               NoveltySearch, NSConfig, {"search": "random"}),
         Entry("serene", "SERENE: NS exploration + elitist emitters on the rewards found, alternating chunks",
               Serene, SereneConfig),
+        Entry("me", "MAP-Elites on a 50x50 grid of the ground-truth descriptor", MAPElites, MEConfig),
+        Entry("cma_me", "CMA-ME: MAP-Elites with CMA-ES optimizing emitters (evosax), all emitters in lockstep",
+              MAPElites, MEConfig, {"emitter": "cma"}),
+        Entry("moo_nr", "MOO-NR: NSGA-II on (novelty, reward)", NoveltySearch, NSConfig, {"selection": "nsga_reward"}),
     ]
 }
 ALIASES = {"rnd": "rs"}

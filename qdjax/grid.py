@@ -3,10 +3,14 @@
 Cells follow numpy.histogram2d: equal bins between the bounds, a point on the upper bound falls
 in the last bin, points outside the bounds fall in no cell (computed in float32, so a point
 within rounding of an inner bin edge may land in the neighbouring cell). Coverage is the percentage of cells
-reached at least once. The same cell indexing serves the MAP-Elites grid.
+reached at least once. The same cells hold MAP-Elites' elites (`GridArchive`).
 """
 from __future__ import annotations
 
+from typing import Any
+
+import flax.struct
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -47,3 +51,50 @@ def coverage_of_points(points: np.ndarray, low, high, bins: int = BINS) -> float
     points = np.asarray(points, np.float64).reshape(-1, len(low))
     hist, _ = np.histogramdd(points, bins=bins, range=list(zip(low, high)))
     return 100.0 * float((hist > 0).mean())
+
+
+@flax.struct.dataclass
+class GridArchive:
+    """MAP-Elites' archive: one elite per cell of the 50x50 grid over the descriptor bounds."""
+
+    data: Any  # pytree with a leading axis of bins**D cells
+    filled: jax.Array  # (cells,)
+
+    @property
+    def count(self):
+        return self.filled.sum(dtype=jnp.int32)
+
+
+def empty_grid_archive(example, dims: int = 2, bins: int = BINS) -> GridArchive:
+    cells = bins**dims
+    data = jax.tree.map(lambda x: jnp.zeros((cells,) + jnp.shape(x), jnp.asarray(x).dtype), example)
+    return GridArchive(data=data, filled=jnp.zeros((cells,), bool))
+
+
+def insert(archive: GridArchive, items, points, fitness, mask, low, high, bins: int = BINS):
+    """Insert a batch: each cell takes its best candidate (the last of equals, as sequential
+    insertion would) if the cell is empty or the candidate's fitness is >= the elite's.
+    `fitness` is a function of the data pytree. Returns the archive and which items were stored."""
+    cells = archive.filled.shape[0]
+    idx = cell_index(points, low, high, bins)
+    ok = mask & (idx >= 0)
+    seg = jnp.where(ok, idx, cells)  # an extra segment for the invalid ones
+    f = jnp.where(ok, fitness(items), -jnp.inf)
+    best = jax.ops.segment_max(f, seg, num_segments=cells + 1)
+    order = jnp.arange(f.shape[0])
+    is_best = ok & (f >= best[seg])
+    winner = jax.ops.segment_max(jnp.where(is_best, order, -1), seg, num_segments=cells + 1)
+    chosen = ok & (winner[seg] == order)
+    stored_f = fitness(archive.data)[jnp.clip(idx, 0, cells - 1)]
+    beats = chosen & (~archive.filled[jnp.clip(idx, 0, cells - 1)] | (f >= stored_f))
+    target = jnp.where(beats, idx, cells)
+    data = jax.tree.map(lambda buf, x: buf.at[target].set(x.astype(buf.dtype), mode="drop"), archive.data, items)
+    return GridArchive(data=data, filled=archive.filled.at[target].set(True, mode="drop")), beats
+
+
+def compact(archive: GridArchive):
+    """The filled cells first, as a plain `qdjax.archive.Archive` (for saving and plotting)."""
+    from qdjax.archive import Archive
+
+    order = jnp.argsort(~archive.filled, stable=True)
+    return Archive(data=jax.tree.map(lambda x: x[order], archive.data), count=archive.count, dropped=jnp.int32(0))

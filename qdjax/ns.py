@@ -24,6 +24,9 @@ from qdjax import archive as archive_lib
 from qdjax import descriptors, genome, grid, novelty
 from qdjax.config import check_choice, check_int, fail
 from qdjax.population import Individuals, Progress, concat, empty_progress, take, top_indices
+from qdjax.selection import nsga2_select
+
+SELECTIONS = ("novelty", "nsga_reward")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,6 +38,7 @@ class NSConfig:
     archive_per_gen: int = 5  # N_Q
     archive_policy: str = "random"  # "random" (SERENE/STAX) or "best" (TAXONS ICRA)
     search: str = "novelty"  # "novelty", or "random" for random search (RS)
+    selection: str = "novelty"  # survivors: "novelty" truncation, or "nsga_reward" (NSGA-II on novelty, reward: MOO-NR)
     descriptor: str = "ground_truth"  # see qdjax.descriptors
     n_points: int = 5  # samples along the trajectory for descriptor="multi_point"
     random_dim: int = 10  # RNS descriptor size
@@ -63,6 +67,7 @@ class NSConfig:
         check_choice("search", self.search, ("novelty", "random"))
         check_choice("descriptor", self.descriptor, descriptors.DESCRIPTOR_SPACES)
         check_choice("archive_policy", self.archive_policy, ("random", "best"))
+        check_choice("selection", self.selection, SELECTIONS)
         check_int("budget", self.budget, 1)
         one_generation = self.pop_size + self.offspring_size
         if self.budget < one_generation:
@@ -177,7 +182,10 @@ class NoveltySearch:
         nov = novelty.knn_novelty(candidates.descriptor, jnp.concatenate(refs), jnp.concatenate(ref_masks), c.k)
         arch_scores = jax.random.uniform(key, (lam,)) if c.archive_policy == "random" else nov[m:]
         picks, picks_ok = top_indices(arch_scores, valid, c.archive_per_gen)
-        survivors, _ = top_indices(nov, cand_mask, c.pop_size)
+        if c.selection == "nsga_reward":
+            survivors, _ = nsga2_select(jnp.stack([nov, candidates.reward], -1), cand_mask, c.pop_size)
+        else:
+            survivors, _ = top_indices(nov, cand_mask, c.pop_size)
         return survivors, nov[survivors], picks, picks_ok
 
     def step(self, state: NSState) -> tuple[NSState, Metrics]:

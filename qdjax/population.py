@@ -31,6 +31,7 @@ class Progress:
     max_reward: jax.Array  # (A,) best reward seen in each reward area (0 if none)
     rewarded: jax.Array  # (A,) evaluations that earned a reward in each area
     evaluations: jax.Array
+    explore_evaluations: jax.Array  # the exploration share of `evaluations`
 
     def record(self, env, batch: Individuals, mask, exploration: bool = True) -> "Progress":
         """Count the masked-in evaluations of a batch."""
@@ -45,6 +46,7 @@ class Progress:
             max_reward=jnp.maximum(self.max_reward, best),
             rewarded=self.rewarded + in_area.sum(0, dtype=jnp.int32),
             evaluations=self.evaluations + mask.sum(dtype=jnp.int32),
+            explore_evaluations=self.explore_evaluations + (mask.sum(dtype=jnp.int32) if exploration else 0),
         )
 
 
@@ -56,6 +58,7 @@ def empty_progress(env) -> Progress:
         max_reward=jnp.zeros((n_areas,), jnp.float32),
         rewarded=jnp.zeros((n_areas,), jnp.int32),
         evaluations=jnp.int32(0),
+        explore_evaluations=jnp.int32(0),
     )
 
 

@@ -251,7 +251,7 @@ def archive_arrays(archive, seed_index: int) -> dict[str, np.ndarray]:
     return {k: np.asarray(v)[seed_index, :n] for k, v in fields.items()}
 
 
-AREA_FIELDS = ("max_reward", "rewarded")  # metrics with one value per reward area
+AREA_FIELDS = ("max_reward", "rewarded", "exploit_assigned")  # metrics with one value per reward area
 
 
 def metrics_table(history: History, seeds) -> tuple[list[str], list[list]]:

@@ -85,6 +85,7 @@ class Counts:
     promoted: jax.Array  # emitters created
     terminated: jax.Array
     evicted: jax.Array  # emitters lost to a full set
+    assigned: jax.Array  # (A,) exploitation evaluations per reward area of the emitters' ancestors
 
 
 @flax.struct.dataclass
@@ -118,6 +119,8 @@ class SereneMetrics:
     candidates: jax.Array  # waiting now
     emitters_created: jax.Array
     emitters_terminated: jax.Array
+    explore_evaluations: jax.Array
+    exploit_assigned: jax.Array  # (A,) exploitation evaluations spent on each reward area
     explore_chunks: jax.Array
     exploit_chunks: jax.Array
 
@@ -167,7 +170,7 @@ class Serene:
             emitters=em.empty_emitters(example, c.max_emitters, c.emitter_pop, self.window, c.archive_per_gen),
             scheduler=sched.init_scheduler(),
             progress=empty_progress(self.env).record(self.env, population, jnp.ones((c.pop_size,), bool)),
-            counts=Counts(*(jnp.int32(0) for _ in range(7))),
+            counts=Counts(*(jnp.int32(0) for _ in range(7)), assigned=jnp.zeros((len(self.env.reward_radii),), jnp.int32)),
         )
 
     def _evaluate(self, key, genomes):
@@ -226,9 +229,14 @@ class Serene:
         mask = jnp.concatenate([jnp.ones_like(s.novelty, bool), s.offspring_valid, s.archive.mask, s.reward_archive.mask])
         return ref, mask
 
-    def _record(self, s: SereneState, batch: Individuals, mask) -> Progress:
+    def _record(self, s: SereneState, batch: Individuals, mask, ancestor_area) -> SereneState:
+        """Count emitter evaluations (batch (E, n)), assigning them to their ancestor's area."""
         flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[mask.ndim:]), batch)
-        return s.progress.record(self.env, flat, mask.reshape(-1), exploration=False)
+        per_emitter = mask.reshape(mask.shape[0], -1).sum(1, dtype=jnp.int32)
+        areas = jnp.arange(len(self.env.reward_radii))
+        assigned = ((ancestor_area[:, None] == areas[None, :]) * per_emitter[:, None]).sum(0, dtype=jnp.int32)
+        return s.replace(progress=s.progress.record(self.env, flat, mask.reshape(-1), exploration=False),
+                         counts=s.counts.replace(assigned=s.counts.assigned + assigned))
 
     def _emitter_generation(self, key, s: SereneState, batch: em.EmitterSet, valid):
         """One generation of a batch of emitters: breed, evaluate, select, record, archive."""
@@ -240,9 +248,8 @@ class Serene:
         batch = batch.replace(steps=batch.steps + occupied)
         batch = em.record_values(batch, em.n_values(batch) - 1)
         enter, batch = em.reward_archive_entries(batch, occupied)
-        s = s.replace(reward_archive=em.add_to_reward_archive(s.reward_archive, batch.pop, enter),
-                      progress=self._record(s, off, valid))
-        return s, batch
+        s = self._record(s, off, valid, batch.ancestor.area)
+        return s.replace(reward_archive=em.add_to_reward_archive(s.reward_archive, batch.pop, enter)), batch
 
     def _bootstrap(self, s: SereneState, left):
         """Bootstrap candidates in batches of E while more than K_Bud / 3 of the chunk is left."""
@@ -269,7 +276,7 @@ class Serene:
             batch = batch.replace(pop=self._evaluate(k_eval, batch.pop.genome))
             batch = em.record_values(batch, jnp.zeros((e,), jnp.int32))
             pop_ok = jnp.repeat(slot_ok[:, None], c.emitter_pop, axis=1)
-            st = st.replace(key=key, progress=self._record(st, batch.pop, pop_ok))
+            st = self._record(st.replace(key=key), batch.pop, pop_ok, batch.ancestor.area)
             off_ok = jnp.repeat(slot_ok[:, None], c.emitter_pop * c.emitter_offspring_per_parent, axis=1)
 
             def generation(g, carry):
@@ -396,6 +403,8 @@ class Serene:
             candidates=s.candidates.valid.sum(dtype=jnp.int32),
             emitters_created=s.counts.promoted,
             emitters_terminated=s.counts.terminated,
+            explore_evaluations=p.explore_evaluations,
+            exploit_assigned=s.counts.assigned,
             explore_chunks=s.counts.explore_chunks,
             exploit_chunks=s.counts.exploit_chunks,
         )

@@ -117,3 +117,22 @@ def test_emitters_climb_to_the_centre_of_a_reward_area(point):
     _, hn, _ = run_search(ns, [0, 1, 2])
     assert hs.final("max_reward")[:, 0].min() > 0.97
     assert hs.final("rewarded")[:, 0].sum() > 5 * hn.final("rewarded")[:, 0].sum()  # budget goes to the area
+
+
+@pytest.mark.slow
+def test_serene_on_curling_exploits_without_losing_exploration():
+    """Curling, 4 seeds, 12,000 evaluations. SERENE spends a large share of its budget on the
+    reward areas; at equal exploration evaluations it covers the table like NS and finds better
+    rewards. (At equal total budget NS, which explores with twice the evaluations, still finds
+    comparable rewards at this small budget: the thesis' curves are at 500,000.)"""
+    env = envs.make_env("curling")
+    seeds = [0, 1, 2, 3]
+    _, hs, _ = run_search(qdjax.make("serene", env, budget=12000, parallel_emitters=4), seeds)
+    explored = int(hs.final("explore_evaluations").min())
+    _, hn, _ = run_search(qdjax.make("ns", env, budget=100 + (explored - 100) // 200 * 200), seeds)
+    share = hs.final("exploit_assigned").sum(1) / 12000
+    assert share.min() > 0.25, share
+    assert hs.final("coverage").mean() > hn.final("coverage").mean() - 5.0
+    best_serene = hs.final("max_reward").sum(1).mean()
+    best_ns = hn.final("max_reward").sum(1).mean()
+    assert best_serene > best_ns, (best_serene, best_ns)
