@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{summary['algo']} on {summary['env']}: coverage {cov} % (seeds {summary['seeds']}); "
           f"{sum(summary['evaluations'])} evaluations in {summary['wall_seconds']:.1f} s "
           f"({summary['evals_per_second']:.0f}/s on {summary['device']})")
-    print(f"results in {args.out}/ (summary.json, metrics.csv, archive.png, coverage.png, archives as npz)")
+    print(f"results in {args.out}/ ({', '.join(summary['files'])})")
     return 0
 
 

@@ -76,10 +76,68 @@ def coverage_figure(history_arrays: dict[str, np.ndarray], seeds, title: str):
     return fig
 
 
+def _mean_std_curve(ax, x, y, label, color=None):
+    mean, std = y.mean(0), y.std(0)
+    line, = ax.plot(x, mean, lw=1.6, label=label, color=color)
+    ax.fill_between(x, mean - std, mean + std, alpha=0.15, color=line.get_color())
+
+
+def reward_figure(history_arrays: dict[str, np.ndarray], title: str):
+    """Best reward per area against evaluations, mean +- std over seeds."""
+    plt = _pyplot()
+    ev, best = history_arrays["evaluations"], history_arrays["max_reward"]
+    n_areas = best.shape[2]
+    fig, axes = plt.subplots(1, n_areas, figsize=(4 * n_areas, 3.2), squeeze=False)
+    for a in range(n_areas):
+        ax = axes[0, a]
+        _mean_std_curve(ax, ev.mean(0), best[:, :, a], f"area {a}")
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_xlabel("evaluations")
+        ax.set_ylabel("max reward")
+        ax.set_title(f"reward area {a}", fontsize=9)
+        ax.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def budget_split_figure(history_arrays: dict[str, np.ndarray], seeds, title: str):
+    """Per seed, the share of the budget spent exploring and exploiting each reward area (or,
+    for algorithms without exploitation, rewarded in each area)."""
+    plt = _pyplot()
+    ev = history_arrays["evaluations"][:, -1].astype(float)
+    if "exploit_assigned" in history_arrays:
+        parts = history_arrays["exploit_assigned"][:, -1].astype(float)
+        first, label = ev - parts.sum(1), "exploitation of area"
+        first_name = "exploration"
+    else:
+        parts = history_arrays["rewarded"][:, -1].astype(float)
+        first, label = ev - parts.sum(1), "reward in area"
+        first_name = "no reward"
+    fig, ax = plt.subplots(figsize=(1.2 + 0.6 * len(seeds), 3.2))
+    x = np.arange(len(seeds))
+    bottom = first / ev
+    ax.bar(x, bottom, color="lightgrey", label=first_name)
+    for a in range(parts.shape[1]):
+        share = parts[:, a] / ev
+        ax.bar(x, share, bottom=bottom, label=f"{label} {a}")
+        bottom = bottom + share
+    ax.set_xticks(x, [str(s) for s in seeds])
+    ax.set_xlabel("seed")
+    ax.set_ylabel("share of the budget")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, loc="lower right")
+    return fig
+
+
 def write_run_plots(out: Path, env, config: dict, history, archives: dict[str, list[dict]]) -> list[str]:
     plt = _pyplot()
     title = f"{config['algo']} on {config['env']}, budget {config['budget']}"
     written = []
+    for name, fig in [("rewards.png", reward_figure(history.arrays, title)),
+                      ("budget_split.png", budget_split_figure(history.arrays, config["seeds"], title))]:
+        _save(fig, out / name)
+        plt.close(fig)
+        written.append(name)
     fig = archive_figure(env, archives, config["seeds"], title)
     _save(fig, out / "archive.png")
     plt.close(fig)

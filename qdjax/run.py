@@ -312,6 +312,13 @@ def write_results(out: Path, env, algo, config, state, history: History, wall: f
         "archive_size": [int(a) for a in h["archive_size"][:, -1]],
         "max_reward": {str(a): [round(float(r), 6) for r in h["max_reward"][:, -1, a]] for a in range(n_areas)},
         "budget_split": split,
+        **({"exploitation_split": {
+            "exploration": [round(float(1 - a.sum() / e), 6) for a, e in zip(h["exploit_assigned"][:, -1], evaluations)],
+            **{str(i): [round(float(a[i] / e), 6) for a, e in zip(h["exploit_assigned"][:, -1], evaluations)]
+               for i in range(n_areas)}},
+            "emitters_created": [int(x) for x in h["emitters_created"][:, -1]],
+            "emitters_terminated": [int(x) for x in h["emitters_terminated"][:, -1]]}
+           if "exploit_assigned" in h else {}),
         "wall_seconds": round(wall, 3),
         "compile_seconds": round(compile_seconds, 3),
         "evals_per_second": round(float(evaluations.sum()) / wall, 2),

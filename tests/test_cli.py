@@ -167,3 +167,22 @@ def test_every_algorithm_family_runs_on_every_env_through_the_cli(capsys, tmp_pa
         assert code == 0, err
         summary = json.loads((out / "summary.json").read_text())
         assert summary["evaluations"] == [60] and 0 < summary["coverage"][0] <= 100
+
+
+@pytest.mark.parametrize("algo", ["serene", "me", "cma_me", "moo_nr"])
+def test_reward_aware_algorithms_write_their_plots_and_summary(capsys, tmp_path, algo):
+    out = tmp_path / algo
+    code, _, err = run_cli(capsys, "run", algo, "point2d", "--budget", "1300", "--seeds", "2", "--out", str(out),
+                           "--no-progress", *(["--set", "chunk_size=200"] if algo == "serene" else []))
+    assert code == 0, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["evaluations"] == [1300, 1300]
+    assert set(summary["max_reward"]) == {"0", "1"} and len(summary["max_reward"]["0"]) == 2
+    split = summary["budget_split"]
+    assert all(abs(split["none"][i] + split["0"][i] + split["1"][i] - 1) < 1e-5 for i in range(2))
+    if algo == "serene":
+        assert "exploitation_split" in summary and "emitters_created" in summary
+        with np.load(out / "reward_archive_seed0.npz") as r:
+            assert np.all(r["reward"] > 0)
+    for png in ("archive.png", "coverage.png", "rewards.png", "budget_split.png"):
+        assert (out / png).exists()
