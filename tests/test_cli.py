@@ -39,8 +39,8 @@ def test_list_names_algorithms_and_envs(capsys):
 @pytest.mark.parametrize(
     "argv,message",
     [
-        (["run", "nope", "hardmaze"], "unknown algorithm 'nope'; valid: ns, ns_multi, pns, rns, rs"),
-        (["run", "ns", "mars"], "unknown environment 'mars'; valid: billiard, collectball, curling, hardmaze, redundant_arm"),
+        (["run", "nope", "hardmaze"], "unknown algorithm 'nope'; valid: cma_me, me, moo_nr, ns, ns_multi, pns, rns, rs, serene"),
+        (["run", "ns", "mars"], "unknown environment 'mars'; valid: billiard, collectball, curling, hardmaze, point2d, redundant_arm"),
         (["run", "ns", "hardmaze", "--set", "bogus=1"], "unknown --set key 'bogus'"),
         (["run", "ns", "hardmaze", "--set", "env.gravity=1"], "unknown --set key 'env.gravity'"),
         (["run", "ns", "hardmaze", "--set", "sigma=-0.1"], "sigma=-0.1 is invalid: must be a finite number > 0"),

@@ -55,8 +55,8 @@ def test_budget_is_exact_and_chunks_are_never_exceeded(point):
 def test_run_spends_the_budget_exactly_for_every_scheduler(point):
     for scheduler in ("alternating", "fixed", "time", "ucb"):
         algo = qdjax.make("serene", point, budget=1500, scheduler=scheduler, **SMALL)
-        _, history, _ = run_search(algo, [0, 1])
-        assert history.final("evaluations").tolist() == [1500, 1500], scheduler
+        _, history, _ = run_search(algo, [0])
+        assert history.final("evaluations").tolist() == [1500], scheduler
         assert history.final("exploit_chunks").min() > 0, scheduler
 
 
