@@ -44,8 +44,8 @@ def timed(fn, *args, repeats: int = 5):
 
 def report(row):
     """Print a row as soon as it is measured (a long GPU call may be cut off)."""
-    if row["kind"] == "ns_full_run":
-        print(f"{row['kind']:<14} {row['env']:<10} budget {row['budget']} x{row['seeds']} seeds: {row['wall_s']:.1f} s "
+    if row["kind"] == "full_run":
+        print(f"{row['algo'] + ' run':<14} {row['env']:<10} budget {row['budget']} x{row['seeds']} seeds: {row['wall_s']:.1f} s "
               f"(compile {row['compile_s']:.1f} s), {row['evals_per_s']:.0f} evals/s, coverage {row['coverage']}", flush=True)
     else:
         print(f"{row['kind']:<14} {row['env']:<10} {row['batch']:>7} {row.get('unroll', ''):>6} {row['ms']:>10.2f} "
@@ -87,16 +87,16 @@ def generation_row(env_name: str, budget: int, steps: int, repeats: int):
             "ms": dt * 1e3, "evals_per_s": lam / dt, "steps_per_s": lam * env.episode_length / dt}
 
 
-def full_run_row(env_name: str, budget: int, seeds: int):
+def full_run_row(algo_name: str, env_name: str, budget: int, seeds: int):
     env = envs.make_env(env_name)
     t = time.perf_counter()
-    algo = qdjax.make("ns", env, budget)
+    algo = qdjax.make(algo_name, env, budget)
     runner = Runner(algo, list(range(seeds)))
     state, history = runner.init()
     state, history = runner.advance(state, history)
     jax.block_until_ready(state)
     wall = time.perf_counter() - t
-    return {"kind": "ns_full_run", "env": env_name, "budget": budget, "seeds": seeds, "wall_s": wall,
+    return {"kind": "full_run", "algo": algo_name, "env": env_name, "budget": budget, "seeds": seeds, "wall_s": wall,
             "compile_s": runner.compile_seconds, "evals_per_s": budget * seeds / wall,
             "coverage": [float(c) for c in history.final("coverage")]}
 
@@ -109,8 +109,9 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--generation-steps", type=int, default=10, help="generations per timed chunk (0: skip)")
     p.add_argument("--generation-budget", type=int, default=500_000, help="sizes the archive of the timed generation")
-    p.add_argument("--full-run", type=int, default=0, help="also time a whole NS run of this budget (0: skip)")
-    p.add_argument("--full-run-seeds", type=int, default=1)
+    p.add_argument("--full-run", type=int, default=0, help="also time whole runs of this budget (0: skip)")
+    p.add_argument("--full-run-algos", default="ns", help="comma-separated algorithms for the whole runs")
+    p.add_argument("--full-run-seeds", default="1", help="comma-separated seed counts (seeds run under vmap)")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
 
@@ -118,18 +119,25 @@ def main(argv=None):
     print(f"device: {device}  jax {jax.__version__}")
     print(f"{'kind':<14} {'env':<10} {'batch':>7} {'unroll':>6} {'ms/call':>10} {'evals/s':>12} {'env steps/s':>12}")
     env_names = sorted(envs.ENVIRONMENTS) if a.env == "all" else a.env.split(",")
+    out = Path(a.out) if a.out else Path(__file__).parent / "results" / f"throughput_{jax.devices()[0].platform}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
     rows = []
+
+    def keep(new_rows):
+        # Rewritten after every row so that a run cut off by a time limit keeps what it measured.
+        rows.extend(new_rows)
+        out.write_text(json.dumps({"device": device, "jax": jax.__version__, "rows": rows}, indent=2))
+
     for name in env_names:
-        rows += rollout_rows(name, [int(b) for b in a.batches.split(",")], [int(u) for u in a.unroll.split(",")], a.repeats)
+        keep(rollout_rows(name, [int(b) for b in a.batches.split(",")], [int(u) for u in a.unroll.split(",")], a.repeats))
     # Whole-search rows are for HardMaze when it is among them, else the first environment named.
     search_env = "hardmaze" if "hardmaze" in env_names else env_names[0]
     if a.generation_steps:
-        rows.append(report(generation_row(search_env, a.generation_budget, a.generation_steps, a.repeats)))
+        keep([report(generation_row(search_env, a.generation_budget, a.generation_steps, a.repeats))])
     if a.full_run:
-        rows.append(report(full_run_row(search_env, a.full_run, a.full_run_seeds)))
-    out = Path(a.out) if a.out else Path(__file__).parent / "results" / f"throughput_{jax.devices()[0].platform}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"device": device, "jax": jax.__version__, "rows": rows}, indent=2))
+        for algo_name in a.full_run_algos.split(","):
+            for seeds in (int(s) for s in a.full_run_seeds.split(",")):
+                keep([report(full_run_row(algo_name, search_env, a.full_run, seeds))])
     print(f"wrote {out}")
 
 

@@ -16,6 +16,21 @@ from qdjax.ns import NoveltySearch, NSConfig
 from qdjax.serene import Serene, SereneConfig
 
 
+# TAXONS (ICRA 2020): the autoencoder with BatchNorm on the final frame, trained every 30
+# generations for 5 epochs; the 5 best by the generation's criterion are archived; mutation of
+# each gene with p = 0.2 in each genome with p = 0.9.
+TAXONS = dict(descriptor="learned", ae_kind="taxons", ae_frames=1, ae_schedule="every", ae_interval=30,
+              ae_epochs=5, selection="alternate", novelty_warmup=30, archive_policy="best", gene_prob=0.2,
+              agent_prob=0.9)
+
+# STAX: SERENE exploring in the STAX autoencoder's codes of 5 frames, NSGA-II on (novelty,
+# surprise), trained after exploration chunks 1, 3, 6, 10, ... for at most 100 epochs with an
+# 80/20 validation split and early stopping.
+STAX = dict(descriptor="learned", ae_kind="stax", ae_frames=5, ae_schedule="growing", ae_epochs=100,
+            ae_validation=0.2, selection="nsga_surprise")
+STAX_ALT = {**STAX, "selection": "alternate"}
+
+
 @dataclasses.dataclass(frozen=True)
 class Entry:
     name: str
@@ -41,6 +56,27 @@ REGISTRY: dict[str, Entry] = {
         Entry("cma_me", "CMA-ME: MAP-Elites with CMA-ES optimizing emitters (evosax), all emitters in lockstep",
               MAPElites, MEConfig, {"emitter": "cma"}),
         Entry("moo_nr", "MOO-NR: NSGA-II on (novelty, reward)", NoveltySearch, NSConfig, {"selection": "nsga_reward"}),
+        Entry("taxons", "TAXONS: NS in an autoencoder's code of the final frame, novelty or surprise each generation",
+              NoveltySearch, NSConfig, TAXONS),
+        Entry("taxo_n", "TAXO-N: TAXONS selecting on novelty only", NoveltySearch, NSConfig,
+              {**TAXONS, "selection": "novelty"}),
+        Entry("taxo_s", "TAXO-S: TAXONS selecting on surprise only", NoveltySearch, NSConfig,
+              {**TAXONS, "selection": "surprise"}),
+        Entry("nt", "NT: TAXONS' novelty with an untrained, random autoencoder", NoveltySearch, NSConfig,
+              {**TAXONS, "selection": "novelty", "ae_train": False}),
+        Entry("stax", "STAX (= STAX_multi): SERENE exploring in a learned space of 5 frames, NSGA-II on (novelty, surprise)",
+              Serene, SereneConfig, STAX),
+        Entry("stax_single", "STAX_single: STAX with the final frame only", Serene, SereneConfig, {**STAX, "ae_frames": 1}),
+        Entry("stax_alt_multi", "STAX-ALT_multi: STAX with TAXONS' novelty/surprise alternation instead of NSGA-II",
+              Serene, SereneConfig, STAX_ALT),
+        Entry("stax_alt_single", "STAX-ALT_single: STAX-ALT with the final frame only", Serene, SereneConfig,
+              {**STAX_ALT, "ae_frames": 1}),
+        Entry("stax_nt", "STAX-NT: STAX with an untrained, random autoencoder", Serene, SereneConfig,
+              {**STAX, "ae_train": False}),
+        Entry("stax_nt_reset", "STAX-NT_reset: STAX re-randomising its untrained autoencoder at each training time",
+              Serene, SereneConfig, {**STAX, "ae_train": False, "ae_reset": True}),
+        Entry("stax_reset", "STAX_reset: STAX re-initialising its autoencoder before each training", Serene,
+              SereneConfig, {**STAX, "ae_reset": True}),
     ]
 }
 ALIASES = {"rnd": "rs"}
@@ -73,6 +109,14 @@ def parse_settings(name: str, items) -> dict[str, Any]:
 def make(name: str, env, budget: int, **overrides):
     entry = resolve(name)
     return entry.family(env, build_config(name, budget, overrides))
+
+
+def functions(name: str, env, budget: int, **overrides):
+    """The pure pair `(init, step)` of a named algorithm: `init(key) -> State` and
+    `step(State) -> (State, Metrics)`; `jax.jit(step)` runs one step (a generation, or a SERENE /
+    STAX chunk with its training) and `jax.vmap` of either runs many seeds in one call."""
+    algo = make(name, env, budget, **overrides)
+    return algo.init, algo.step
 
 
 def names() -> list[str]:

@@ -4,14 +4,14 @@ ground_truth  the environment's hand-designed descriptor of the final state (NS)
 multi_point   the ground-truth descriptor at K = n_points times, concatenated (NS_multi)
 genome        the genome itself (PNS)
 random        a fresh uniform [0, 1)^random_dim vector per evaluation, drawn once (RNS)
-Learned spaces (TAXONS/STAX autoencoders) plug in the same way.
+learned       autoencoder codes of rendered frames (TAXONS, STAX), see `qdjax.learned`
 """
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 
-DESCRIPTOR_SPACES = ("ground_truth", "multi_point", "genome", "random")
+DESCRIPTOR_SPACES = ("ground_truth", "multi_point", "genome", "random", "learned")
 
 
 def descriptor_size(space: str, env, n_points: int, random_dim: int) -> int:

@@ -1,4 +1,5 @@
-"""Novelty Search and its baselines (PNS, RNS, NS_multi, RS) as one configurable search.
+"""Novelty Search and its relatives (PNS, RNS, NS_multi, RS, MOO-NR, TAXONS and its ablations)
+as one configurable search.
 
 A generation: every parent of the population (M = 100) gets m = 2 mutated offspring; the
 offspring are evaluated; the novelty of parents and offspring is measured against parents,
@@ -7,6 +8,13 @@ or the most novel); the M most novel of parents and offspring survive ((mu + lam
 truncation). Random search instead draws a fresh population each generation and archives 5 of
 it at random. `init` evaluates the initial population; `step` runs one generation. The budget is
 exact: the last generation evaluates only what is left, the rest of it is masked out.
+
+Survivors are chosen by `selection`: novelty truncation; NSGA-II on (novelty, reward) (MOO-NR);
+and, with a learned descriptor (an autoencoder's codes of rendered frames, `qdjax.learned`),
+surprise truncation (TAXO-S), TAXONS' random alternation of novelty and surprise, or NSGA-II on
+(novelty, surprise). TAXONS trains its autoencoder every `ae_interval` generations on the
+frames of the offspring of the last `ae_interval` generations and of the archive, then
+re-encodes the population and the archive.
 """
 from __future__ import annotations
 
@@ -26,7 +34,8 @@ from qdjax.config import check_choice, check_int, fail
 from qdjax.population import Individuals, Progress, concat, empty_progress, take, top_indices
 from qdjax.selection import nsga2_select
 
-SELECTIONS = ("novelty", "nsga_reward")
+SELECTIONS = ("novelty", "nsga_reward", "surprise", "alternate", "nsga_surprise")
+NEEDS_SURPRISE = ("surprise", "alternate", "nsga_surprise")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +56,20 @@ class NSConfig:
     agent_prob: float = 1.0  # per-genome mutation probability (TAXONS: 0.9)
     genome_low: float = genome.DEFAULT_BOUNDS[0]
     genome_high: float = genome.DEFAULT_BOUNDS[1]
+    # Learned descriptors (descriptor="learned"):
+    ae_kind: str = "stax"  # autoencoder architecture: "taxons" or "stax"
+    ae_frames: int = 1  # frames per rollout; 1 = the final frame, 5 = STAX's samples
+    ae_train: bool = True  # False: an untrained, randomly initialised AE (NT)
+    ae_reset: bool = False  # re-initialise the AE at each training time (the _reset ablations)
+    ae_schedule: str = "every"  # "every" ae_interval steps, or "growing" (after steps 1, 3, 6, 10, ...)
+    ae_interval: int = 30
+    ae_epochs: int = 5  # epochs per training (at most, with validation)
+    ae_validation: float = 0.0  # share held out for early stopping (STAX: 0.2)
+    novelty_warmup: int = 30  # generations of novelty only before selection="alternate" starts
+
+    @property
+    def learned(self) -> bool:
+        return self.descriptor == "learned"
 
     @property
     def offspring_size(self) -> int:
@@ -68,6 +91,19 @@ class NSConfig:
         check_choice("descriptor", self.descriptor, descriptors.DESCRIPTOR_SPACES)
         check_choice("archive_policy", self.archive_policy, ("random", "best"))
         check_choice("selection", self.selection, SELECTIONS)
+        if self.selection in NEEDS_SURPRISE and not self.learned:
+            fail("selection", self.selection, "needs a learned descriptor (descriptor=learned) for the surprise")
+        if self.learned:
+            from qdjax.autoencoder import KINDS
+
+            check_choice("ae_kind", self.ae_kind, KINDS)
+            check_int("ae_frames", self.ae_frames, 1)
+            check_choice("ae_schedule", self.ae_schedule, ("every", "growing"))
+            check_int("ae_interval", self.ae_interval, 1)
+            check_int("ae_epochs", self.ae_epochs, 1)
+            check_int("novelty_warmup", self.novelty_warmup, 0)
+            if not 0.0 <= self.ae_validation < 1.0:
+                fail("ae_validation", self.ae_validation, "must be a fraction in [0, 1)")
         check_int("budget", self.budget, 1)
         one_generation = self.pop_size + self.offspring_size
         if self.budget < one_generation:
@@ -100,6 +136,7 @@ class NSState:
     archive: archive_lib.Archive  # of Individuals
     progress: Progress
     generation: jax.Array
+    learner: Any = None  # learned.Learner: the autoencoder, its schedule and its recent frames
 
 
 @flax.struct.dataclass
@@ -111,6 +148,23 @@ class Metrics:
     mean_novelty: jax.Array
     max_reward: jax.Array  # (A,)
     rewarded: jax.Array  # (A,)
+    archive_coverage: jax.Array  # % of the grid reached by the archive's final points (TAXONS' metric)
+
+
+@flax.struct.dataclass
+class LearnedMetrics(Metrics):
+    mean_surprise: jax.Array = 0.0
+    ae_trainings: jax.Array = 0
+    ae_epochs: jax.Array = 0  # of the last training
+    ae_loss: jax.Array = 0.0  # last training epoch's loss
+    ae_validation: jax.Array = 0.0  # last validation error (0 without validation)
+
+
+def learned_metrics(learner, population: Individuals) -> dict[str, jax.Array]:
+    """The LearnedMetrics fields: the population's surprise and the autoencoder's last training."""
+    st = learner.status
+    return dict(mean_surprise=population.surprise.mean(), ae_trainings=st.trainings, ae_epochs=st.epochs,
+                ae_loss=st.loss, ae_validation=st.validation)
 
 
 class NoveltySearch:
@@ -119,16 +173,30 @@ class NoveltySearch:
     def __init__(self, env, config: NSConfig):
         self.env = env
         self.config = config.validate()
-        self.descriptor_size = descriptors.descriptor_size(config.descriptor, env, config.n_points, config.random_dim)
-        self.n_samples = descriptors.n_samples(config.descriptor, config.n_points)
+        c = self.config
+        if c.learned:
+            from qdjax import learned
+
+            self.space = learned.LearnedSpace(env, c.ae_kind, c.ae_frames, c.ae_frames == 1)
+            self.descriptor_size = self.space.descriptor_size
+            self.n_samples = c.ae_frames
+        else:
+            self.space = None
+            self.descriptor_size = descriptors.descriptor_size(c.descriptor, env, c.n_points, c.random_dim)
+            self.n_samples = descriptors.n_samples(c.descriptor, c.n_points)
 
     @property
     def n_steps(self) -> int:
         return self.config.n_generations
 
-    def evaluate(self, key, genomes) -> Individuals:
+    def evaluate(self, key, genomes, learner=None) -> Individuals:
+        """Roll out and describe a batch of genomes (with the learner's autoencoder if learned)."""
         c = self.config
-        rollout = evaluate(self.env, genomes, n_samples=self.n_samples)
+        rollout = evaluate(self.env, genomes, n_samples=self.n_samples, with_render=c.learned)
+        if c.learned:
+            desc, surprise = self.space.describe(learner.ae, rollout.render_states)
+            return Individuals(genome=genomes, descriptor=desc, point=rollout.descriptor, reward=rollout.reward,
+                               area=rollout.area, render_states=rollout.render_states, surprise=surprise)
         return Individuals(
             genome=genomes,
             descriptor=descriptors.describe(c.descriptor, key, rollout, genomes, c.random_dim),
@@ -137,13 +205,21 @@ class NoveltySearch:
             area=rollout.area,
         )
 
+    def init_learner(self, key):
+        from qdjax import learned
+
+        c = self.config
+        frames = c.ae_interval * c.offspring_size if c.ae_schedule == "every" else 0
+        return learned.init_learner(self.space, key, frames, self.env.render_state_size)
+
     def _random_genomes(self, key, n: int):
         return genome.random_genomes(key, n, self.env.controller.genome_size, (self.config.genome_low, self.config.genome_high))
 
     def init(self, key) -> NSState:
         c = self.config
         key, k_genomes, k_desc = jax.random.split(key, 3)
-        population = self.evaluate(k_desc, self._random_genomes(k_genomes, c.pop_size))
+        learner = self.init_learner(jax.random.fold_in(key, 1)) if c.learned else None
+        population = self.evaluate(k_desc, self._random_genomes(k_genomes, c.pop_size), learner)
         example = take(population, 0)
         return NSState(
             key=key,
@@ -152,6 +228,7 @@ class NoveltySearch:
             archive=archive_lib.empty_archive(example, c.archive_capacity),
             progress=empty_progress(self.env).record(self.env, population, jnp.ones((c.pop_size,), bool)),
             generation=jnp.int32(0),
+            learner=learner,
         )
 
     def breed(self, key, population: Individuals):
@@ -162,7 +239,8 @@ class NoveltySearch:
         parents = jnp.repeat(population.genome, c.offspring_per_parent, axis=0)
         return genome.mutate(key, parents, c.sigma, c.gene_prob, c.agent_prob, (c.genome_low, c.genome_high))
 
-    def select(self, key, population: Individuals, offspring: Individuals, valid, archive, extra_reference=None):
+    def select(self, key, population: Individuals, offspring: Individuals, valid, archive, extra_reference=None,
+               generation=0):
         """Novelty of parents and offspring against parents + offspring + archive (+ an extra
         masked reference set, e.g. SERENE's reward archive), the offspring to archive, and the
         survivors. Returns (survivor indices into parents ++ offspring, their novelty,
@@ -180,21 +258,37 @@ class NoveltySearch:
             refs.append(extra_reference[0])
             ref_masks.append(extra_reference[1])
         nov = novelty.knn_novelty(candidates.descriptor, jnp.concatenate(refs), jnp.concatenate(ref_masks), c.k)
-        arch_scores = jax.random.uniform(key, (lam,)) if c.archive_policy == "random" else nov[m:]
+        k_arch, k_crit = jax.random.split(key)
+        score = self.criterion(k_crit, nov, candidates, generation)
+        arch_scores = jax.random.uniform(k_arch, (lam,)) if c.archive_policy == "random" else score[m:]
         picks, picks_ok = top_indices(arch_scores, valid, c.archive_per_gen)
         if c.selection == "nsga_reward":
             survivors, _ = nsga2_select(jnp.stack([nov, candidates.reward], -1), cand_mask, c.pop_size)
+        elif c.selection == "nsga_surprise":
+            survivors, _ = nsga2_select(jnp.stack([nov, candidates.surprise], -1), cand_mask, c.pop_size)
         else:
-            survivors, _ = top_indices(nov, cand_mask, c.pop_size)
+            survivors, _ = top_indices(score, cand_mask, c.pop_size)
         return survivors, nov[survivors], picks, picks_ok
+
+    def criterion(self, key, nov, candidates: Individuals, generation):
+        """The score of truncation and of archive="best": novelty, surprise, or TAXONS' coin
+        flip between them each generation (novelty only during the warm-up)."""
+        c = self.config
+        if c.selection == "surprise":
+            return candidates.surprise
+        if c.selection == "alternate":
+            use_surprise = (generation >= c.novelty_warmup) & (jax.random.uniform(key) < 0.5)
+            return jnp.where(use_surprise, candidates.surprise, nov)
+        return nov
 
     def step(self, state: NSState) -> tuple[NSState, Metrics]:
         """One generation; the last one of a run evaluates only what is left of the budget."""
         c = self.config
         key, k_gen, k_desc, k_sel = jax.random.split(state.key, 4)
         valid = jnp.arange(c.offspring_size) < c.budget - state.progress.evaluations
-        offspring = self.evaluate(k_desc, self.breed(k_gen, state.population))
-        survivors, nov, picks, picks_ok = self.select(k_sel, state.population, offspring, valid, state.archive)
+        offspring = self.evaluate(k_desc, self.breed(k_gen, state.population), state.learner)
+        survivors, nov, picks, picks_ok = self.select(k_sel, state.population, offspring, valid, state.archive,
+                                                      generation=state.generation)
         new_state = NSState(
             key=key,
             population=take(concat(state.population, offspring), survivors),
@@ -202,20 +296,42 @@ class NoveltySearch:
             archive=archive_lib.add(state.archive, take(offspring, picks), picks_ok),
             progress=state.progress.record(self.env, offspring, valid),
             generation=state.generation + 1,
+            learner=state.learner,
         )
+        if c.learned:
+            new_state = self._learn(new_state, offspring, valid, jax.random.fold_in(key, 7))
         return new_state, self.metrics(new_state)
+
+    def _learn(self, s: NSState, offspring: Individuals, valid, key) -> NSState:
+        """Remember the offspring's frames; when training is due, train on them and the
+        archive's, then re-encode the population and the archive."""
+        from qdjax import learned
+
+        c = self.config
+        learner = learned.remember(s.learner, offspring.render_states, valid)
+        rs = jnp.concatenate([learner.frames, s.archive.data.render_states])
+        mask = jnp.concatenate([learner.frames_mask, s.archive.mask])
+        stored = [(s.population, jnp.ones(s.novelty.shape, bool)), (s.archive.data, s.archive.mask)]
+        learner, (population, archive_data) = learned.update(self.space, c, learner, key, rs, mask, stored)
+        return s.replace(learner=learner, population=population, archive=s.archive.replace(data=archive_data))
 
     def metrics(self, state: NSState) -> Metrics:
         p = state.progress
-        return Metrics(
+        a = state.archive
+        base = dict(
             evaluations=p.evaluations,
             coverage=grid.coverage(p.coverage_grid),
             coverage_all=grid.coverage(p.all_grid),
-            archive_size=state.archive.count,
+            archive_size=a.count,
             mean_novelty=state.novelty.mean(),
             max_reward=p.max_reward,
             rewarded=p.rewarded,
+            archive_coverage=grid.coverage(grid.mark(grid.empty_grid(a.data.point.shape[-1]), a.data.point, a.mask,
+                                                     self.env.descriptor_low, self.env.descriptor_high)),
         )
+        if not self.config.learned:
+            return Metrics(**base)
+        return LearnedMetrics(**base, **learned_metrics(state.learner, state.population))
 
     def archives(self, state: NSState) -> dict[str, Any]:
         """Named archives to save: {name: Archive of Individuals}."""

@@ -129,6 +129,23 @@ def budget_split_figure(history_arrays: dict[str, np.ndarray], seeds, title: str
     return fig
 
 
+def save_reconstructions(path: Path, frames, reconstructions, title: str) -> None:
+    """Frames (top row) above the autoencoder's reconstructions (bottom row)."""
+    plt = _pyplot()
+    n = len(frames)
+    fig, axes = plt.subplots(2, n, figsize=(1.6 * n, 3.6), squeeze=False)
+    for i in range(n):
+        for row, img in enumerate((frames[i], reconstructions[i])):
+            axes[row, i].imshow(np.clip(img, 0.0, 1.0), interpolation="nearest")
+            axes[row, i].set_xticks([])
+            axes[row, i].set_yticks([])
+    axes[0, 0].set_ylabel("frame")
+    axes[1, 0].set_ylabel("reconstruction")
+    fig.suptitle(title)
+    _save(fig, path)
+    plt.close(fig)
+
+
 def write_run_plots(out: Path, env, config: dict, history, archives: dict[str, list[dict]]) -> list[str]:
     plt = _pyplot()
     title = f"{config['algo']} on {config['env']}, budget {config['budget']}"

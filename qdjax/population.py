@@ -1,7 +1,8 @@
 """Batches of evaluated genomes and the counters every search keeps.
 
 `Individuals` is a batch (leading axis n) of genomes with their descriptor in the search's
-space, ground-truth final point, reward and reward area. `Progress` counts what the thesis
+space, ground-truth final point, reward and reward area (and, for learned descriptors, the
+render states of their frames and their surprise). `Progress` counts what the thesis
 reports: the coverage grid of exploration evaluations (and of all evaluations, emitters
 included), the best reward seen per reward area, how many evaluations earned a reward in each
 area (the budget split) and the evaluations spent.
@@ -22,6 +23,8 @@ class Individuals:
     point: jax.Array  # (n, D) ground-truth descriptor of the final state
     reward: jax.Array  # (n,)
     area: jax.Array  # (n,) reward area, -1 for none
+    render_states: jax.Array | None = None  # (n, K, R) frames to re-encode (learned descriptors)
+    surprise: jax.Array | None = None  # (n,) reconstruction error (learned descriptors)
 
 
 @flax.struct.dataclass

@@ -248,7 +248,7 @@ def archive_arrays(archive, seed_index: int) -> dict[str, np.ndarray]:
     """The valid entries of one seed's archive as numpy arrays."""
     n = int(np.asarray(archive.count)[seed_index])
     fields = dataclasses.asdict(archive.data) if dataclasses.is_dataclass(archive.data) else archive.data
-    return {k: np.asarray(v)[seed_index, :n] for k, v in fields.items()}
+    return {k: np.asarray(v)[seed_index, :n] for k, v in fields.items() if v is not None}
 
 
 AREA_FIELDS = ("max_reward", "rewarded", "exploit_assigned")  # metrics with one value per reward area
@@ -278,6 +278,27 @@ def metrics_table(history: History, seeds) -> tuple[list[str], list[list]]:
     return header, rows
 
 
+def learned_analysis(out: Path, algo, state, archive, seeds, plots: bool) -> dict:
+    """For learned spaces: the learned-vs-ground-truth distance correlation of each seed's
+    archive, and (with plots) reconstructions of the first seed's archived frames."""
+    from qdjax import analysis
+
+    space = analysis.learned_space(algo)
+    if space is None or archive is None:
+        return {}
+    per_seed = [archive_arrays(archive, i) for i in range(len(seeds))]
+    result = {"learned_gt_correlation": [round(analysis.distance_correlation(a["descriptor"], a["point"]), 4)
+                                         for a in per_seed]}
+    if plots and len(per_seed[0]["descriptor"]):
+        from qdjax import plots as qplots
+
+        ae = jax.tree.map(lambda x: x[0], state.learner.ae)
+        frames, recs = analysis.reconstructions(space, ae, per_seed[0]["render_states"])
+        qplots.save_reconstructions(out / "reconstructions.png", frames, recs, f"seed {seeds[0]}: archived final frames")
+        result["files"] = ["reconstructions.png"]
+    return result
+
+
 def write_results(out: Path, env, algo, config, state, history: History, wall: float, compile_seconds: float, plots: bool):
     seeds = config["seeds"]
     n_areas = len(env.reward_radii)
@@ -296,6 +317,8 @@ def write_results(out: Path, env, algo, config, state, history: History, wall: f
 
         files += qplots.write_run_plots(out, env, config, history, {n: [archive_arrays(a, i) for i in range(len(seeds))]
                                                                    for n, a in archives.items()})
+    learned = learned_analysis(out, algo, state, archives.get("archive"), seeds, plots)
+    files += learned.pop("files", [])
     evaluations = h["evaluations"][:, -1]
     rewarded = h["rewarded"][:, -1]  # (S, A)
     split = {"none": [round(float(1 - r.sum() / e), 6) for r, e in zip(rewarded, evaluations)]}
@@ -319,6 +342,7 @@ def write_results(out: Path, env, algo, config, state, history: History, wall: f
             "emitters_created": [int(x) for x in h["emitters_created"][:, -1]],
             "emitters_terminated": [int(x) for x in h["emitters_terminated"][:, -1]]}
            if "exploit_assigned" in h else {}),
+        **learned,
         "wall_seconds": round(wall, 3),
         "compile_seconds": round(compile_seconds, 3),
         "evals_per_second": round(float(evaluations.sum()) / wall, 2),

@@ -15,11 +15,19 @@ novelty buffer the novelty archive), its improvement re-estimated at the end of 
 rollout call; E = 1 is the thesis' one-at-a-time schedule. The budget is exact: no chunk and no
 run ever exceeds its budget (the last generation of a chunk evaluates only what is left).
 With no reward anywhere nothing is ever exploited and SERENE is NS, generation for generation.
+
+STAX is SERENE exploring with a learned descriptor (`descriptor="learned"`, `qdjax.learned`):
+every genome, emitter offspring included, is described by autoencoder codes of its frames, the
+exploration selects with NSGA-II on (novelty, surprise), and after exploration chunks 1, 3, 6,
+10, ... the autoencoder is trained on the frames of the novelty archive, the reward archive, the
+population and the last offspring; then everything stored is re-encoded (population, offspring,
+archives, candidates and every emitter's population, ancestor and novelty buffer).
 """
 from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import flax.struct
 import jax
@@ -30,7 +38,7 @@ from qdjax import emitters as em
 from qdjax import grid, novelty
 from qdjax import scheduler as sched
 from qdjax.config import check_choice, check_int, fail
-from qdjax.ns import NoveltySearch, NSConfig
+from qdjax.ns import NoveltySearch, NSConfig, learned_metrics
 from qdjax.population import Individuals, Progress, concat, empty_progress, take
 from qdjax.selection import pareto_ranks
 
@@ -66,6 +74,9 @@ class SereneConfig(NSConfig):
                          ("bootstrap_generations", 3), ("parallel_emitters", 0), ("max_emitters", 1),
                          ("max_candidates", 1), ("reward_archive_capacity", 0)]:
             check_int(name, getattr(self, name), lo)
+        if self.chunk_size < self.bootstrap_cost:
+            fail("chunk_size", self.chunk_size, f"must be >= the cost of one bootstrap ({self.bootstrap_cost} evaluations), "
+                 "or no emitter could ever start")
         check_choice("scheduler", self.scheduler, sched.SCHEDULERS)
         if not 0.0 <= self.explore_prob <= 1.0:
             fail("explore_prob", self.explore_prob, "must be a probability in [0, 1]")
@@ -103,6 +114,7 @@ class SereneState:
     scheduler: sched.SchedulerState
     progress: Progress
     counts: Counts
+    learner: Any = None  # learned.Learner (STAX): the autoencoder and its schedule
 
 
 @flax.struct.dataclass
@@ -123,6 +135,15 @@ class SereneMetrics:
     exploit_assigned: jax.Array  # (A,) exploitation evaluations spent on each reward area
     explore_chunks: jax.Array
     exploit_chunks: jax.Array
+
+
+@flax.struct.dataclass
+class StaxMetrics(SereneMetrics):
+    mean_surprise: jax.Array = 0.0
+    ae_trainings: jax.Array = 0
+    ae_epochs: jax.Array = 0
+    ae_loss: jax.Array = 0.0
+    ae_validation: jax.Array = 0.0
 
 
 class Serene:
@@ -154,7 +175,8 @@ class Serene:
     def init(self, key) -> SereneState:
         c = self.config
         key, k_genomes, k_desc = jax.random.split(key, 3)
-        population = self.ns.evaluate(k_desc, self.ns._random_genomes(k_genomes, c.pop_size))
+        learner = self.ns.init_learner(jax.random.fold_in(key, 1)) if c.learned else None
+        population = self.ns.evaluate(k_desc, self.ns._random_genomes(k_genomes, c.pop_size), learner)
         example = take(population, 0)
         zeros = lambda n: jax.tree.map(lambda x: jnp.zeros((n,) + x.shape[1:], x.dtype), population)
         return SereneState(
@@ -171,12 +193,13 @@ class Serene:
             scheduler=sched.init_scheduler(),
             progress=empty_progress(self.env).record(self.env, population, jnp.ones((c.pop_size,), bool)),
             counts=Counts(*(jnp.int32(0) for _ in range(7)), assigned=jnp.zeros((len(self.env.reward_radii),), jnp.int32)),
+            learner=learner,
         )
 
-    def _evaluate(self, key, genomes):
+    def _evaluate(self, key, genomes, learner):
         """Evaluate genomes of any batch shape (..., G) into Individuals of that shape."""
         shape = genomes.shape[:-1]
-        out = self.ns.evaluate(key, genomes.reshape(-1, genomes.shape[-1]))
+        out = self.ns.evaluate(key, genomes.reshape(-1, genomes.shape[-1]), learner)
         return jax.tree.map(lambda x: x.reshape(shape + x.shape[1:]), out)
 
     def _chunk_budget(self, s: SereneState):
@@ -187,7 +210,7 @@ class Serene:
         c, m, lam = self.config, self.config.pop_size, self.config.offspring_size
         key, k_gen, k_desc, k_sel = jax.random.split(s.key, 4)
         valid = jnp.arange(lam) < left
-        off = self.ns.evaluate(k_desc, self.ns.breed(k_gen, s.population))
+        off = self.ns.evaluate(k_desc, self.ns.breed(k_gen, s.population), s.learner)
         union = concat(s.population, off)
         umask = jnp.concatenate([jnp.ones((m,), bool), valid])
         spawned = jnp.concatenate([s.spawned, jnp.zeros((lam,), bool)])
@@ -197,7 +220,7 @@ class Serene:
         nov_rew = novelty.knn_novelty(union.descriptor, rew.data.descriptor, rew.mask, c.k)
         candidates = em.add_candidates(s.candidates, union, sigma, nov_rew, new)
         survivors, nov, picks, picks_ok = self.ns.select(k_sel, s.population, off, valid, s.archive,
-                                                         (rew.data.descriptor, rew.mask))
+                                                         (rew.data.descriptor, rew.mask), s.counts.generations)
         return s.replace(
             key=key,
             population=take(union, survivors),
@@ -219,7 +242,30 @@ class Serene:
             return st, left - used
 
         s, _ = jax.lax.fori_loop(0, self.generations_per_chunk, body, (s, self._chunk_budget(s)))
-        return s.replace(counts=s.counts.replace(explore_chunks=s.counts.explore_chunks + 1))
+        s = s.replace(counts=s.counts.replace(explore_chunks=s.counts.explore_chunks + 1))
+        return self._learn(s) if self.config.learned else s
+
+    def _learn(self, s: SereneState) -> SereneState:
+        """STAX: advance the training schedule by one exploration chunk; when due, train on the
+        frames of the archives, the population and the last offspring, then re-encode everything
+        stored."""
+        from qdjax import learned
+
+        key, k = jax.random.split(s.key)
+        rs = jnp.concatenate([s.archive.data.render_states, s.reward_archive.data.render_states,
+                              s.population.render_states, s.offspring.render_states])
+        mask = jnp.concatenate([s.archive.mask, s.reward_archive.mask, jnp.ones_like(s.spawned), s.offspring_valid])
+        e = s.emitters
+        stored = [(s.population, jnp.ones_like(s.spawned)), (s.offspring, s.offspring_valid),
+                  (s.archive.data, s.archive.mask), (s.reward_archive.data, s.reward_archive.mask),
+                  (s.candidates.ancestor, s.candidates.valid), (e.ancestor, e.active), (e.pop, e.active[:, None]),
+                  (e.reservoir, e.active[:, None] & jnp.isfinite(e.reservoir_key))]
+        learner, new = learned.update(self.ns.space, self.config, s.learner, k, rs, mask, stored)
+        population, offspring, archive, reward_archive, candidates, ancestor, pop, reservoir = new
+        return s.replace(key=key, learner=learner, population=population, offspring=offspring,
+                         archive=s.archive.replace(data=archive), reward_archive=s.reward_archive.replace(data=reward_archive),
+                         candidates=s.candidates.replace(ancestor=candidates),
+                         emitters=e.replace(ancestor=ancestor, pop=pop, reservoir=reservoir))
 
     # -- exploitation -----------------------------------------------------------------------
     def _reference(self, s: SereneState):
@@ -242,7 +288,7 @@ class Serene:
         """One generation of a batch of emitters: breed, evaluate, select, record, archive."""
         c = self.config
         k_breed, k_eval = jax.random.split(key)
-        off = self._evaluate(k_eval, em.breed(k_breed, batch, c.emitter_offspring_per_parent, self.bounds))
+        off = self._evaluate(k_eval, em.breed(k_breed, batch, c.emitter_offspring_per_parent, self.bounds), s.learner)
         occupied = valid.any(axis=1)
         batch = em.elitist_update(batch, off, valid)
         batch = batch.replace(steps=batch.steps + occupied)
@@ -273,7 +319,7 @@ class Serene:
             idx = jax.lax.dynamic_slice(order, (cursor,), (e,))
             batch = em.new_emitters(k_new, take(st.candidates.ancestor, idx), st.candidates.sigma[idx], c.emitter_pop,
                                     self.window, c.archive_per_gen, self.bounds)
-            batch = batch.replace(pop=self._evaluate(k_eval, batch.pop.genome))
+            batch = batch.replace(pop=self._evaluate(k_eval, batch.pop.genome, st.learner))
             batch = em.record_values(batch, jnp.zeros((e,), jnp.int32))
             pop_ok = jnp.repeat(slot_ok[:, None], c.emitter_pop, axis=1)
             st = self._record(st.replace(key=key), batch.pop, pop_ok, batch.ancestor.area)
@@ -390,7 +436,7 @@ class Serene:
 
     def metrics(self, s: SereneState) -> SereneMetrics:
         p = s.progress
-        return SereneMetrics(
+        base = dict(
             evaluations=p.evaluations,
             coverage=grid.coverage(p.coverage_grid),
             coverage_all=grid.coverage(p.all_grid),
@@ -408,6 +454,9 @@ class Serene:
             explore_chunks=s.counts.explore_chunks,
             exploit_chunks=s.counts.exploit_chunks,
         )
+        if not self.config.learned:
+            return SereneMetrics(**base)
+        return StaxMetrics(**base, **learned_metrics(s.learner, s.population))
 
     def archives(self, s: SereneState):
         return {"archive": s.archive, "reward_archive": s.reward_archive}

@@ -39,7 +39,7 @@ def test_list_names_algorithms_and_envs(capsys):
 @pytest.mark.parametrize(
     "argv,message",
     [
-        (["run", "nope", "hardmaze"], "unknown algorithm 'nope'; valid: cma_me, me, moo_nr, ns, ns_multi, pns, rns, rs, serene"),
+        (["run", "nope", "hardmaze"], "unknown algorithm 'nope'; valid: cma_me, me, moo_nr, ns, ns_multi, nt, pns, rns, rs, serene, stax,"),
         (["run", "ns", "mars"], "unknown environment 'mars'; valid: billiard, collectball, curling, hardmaze, point2d, redundant_arm"),
         (["run", "ns", "hardmaze", "--set", "bogus=1"], "unknown --set key 'bogus'"),
         (["run", "ns", "hardmaze", "--set", "env.gravity=1"], "unknown --set key 'env.gravity'"),
