@@ -18,8 +18,11 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/activate
 demo: $(VENV)/.installed
 	$(BIN)/qdjax run ns hardmaze --budget 20000 --seeds 2 --out runs/demo --overwrite
 
+# The learned-space tests run in their own process: their autoencoder programs would otherwise
+# add to the memory that the rest of the suite's compiled programs keep (CI has 24 GiB).
 test: $(VENV)/.installed
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --ignore=tests/test_learned.py
+	$(BIN)/python -m pytest -q tests/test_learned.py
 
 bench: $(VENV)/.installed
 	$(BIN)/python benchmarks/throughput.py

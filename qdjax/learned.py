@@ -22,7 +22,12 @@ from envs.base import render_frames
 from qdjax import autoencoder as ae_lib
 from qdjax.population import Individuals
 
-ENCODE_CHUNK = 128  # render states encoded per loop iteration when re-encoding archives
+ENCODE_CHUNK = 32  # render states per loop iteration when re-encoding archives (x K frames)
+
+
+def frame_chunk() -> int:
+    """Frames encoded together: small on a CPU (memory), large on an accelerator (parallelism)."""
+    return 128 if jax.default_backend() == "cpu" else 2048
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,7 +49,14 @@ class LearnedSpace:
         lead = render_states.shape[:-2]
         k, r = render_states.shape[-2:]
         flat = render_states.reshape((-1, r))
-        codes, errors = ae_lib.encode(self.kind, ae, self.render(flat))
+
+        def encode_one(rs):
+            z, e = ae_lib.encode(self.kind, ae, self.render(rs[None]))
+            return z[0], e[0]
+
+        # At most FRAME_CHUNK frames are rendered and encoded at once: a generation of 200
+        # genomes x 5 frames would otherwise hold GiBs of activations on a CPU.
+        codes, errors = jax.lax.map(encode_one, flat, batch_size=frame_chunk())
         codes = codes.reshape(lead + (k, -1))
         errors = errors.reshape(lead + (k,))
         if self.last_frame_only:
