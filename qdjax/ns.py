@@ -258,7 +258,8 @@ class NoveltySearch:
             refs.append(extra_reference[0])
             ref_masks.append(extra_reference[1])
         nov = novelty.knn_novelty(candidates.descriptor, jnp.concatenate(refs), jnp.concatenate(ref_masks), c.k)
-        k_arch, k_crit = jax.random.split(key)
+        # The archive draw keeps the key itself, so runs without a learned criterion are unchanged.
+        k_arch, k_crit = key, jax.random.fold_in(key, 1)
         score = self.criterion(k_crit, nov, candidates, generation)
         arch_scores = jax.random.uniform(k_arch, (lam,)) if c.archive_policy == "random" else score[m:]
         picks, picks_ok = top_indices(arch_scores, valid, c.archive_per_gen)
