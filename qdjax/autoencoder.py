@@ -90,18 +90,15 @@ class Deconv(nn.Module):
         return y.reshape(n, 2 * h, 2 * wd, self.features) + b
 
 
-_conv, _deconv = Conv, Deconv
-
-
 class TaxonsAE(nn.Module):
     code_size: int = CODE_SIZE
 
     def setup(self):
-        self.enc_convs = [_conv(f) for f in (32, 128, 128, 64)]
+        self.enc_convs = [Conv(f) for f in (32, 128, 128, 64)]
         self.enc_norms = [nn.BatchNorm(momentum=0.9) for _ in range(4)]
         self.enc_fcs = [nn.Dense(f) for f in (1024, 256, self.code_size)]
         self.dec_fcs = [nn.Dense(f) for f in (256, 512)]
-        self.dec_convs = [_deconv(f) for f in (64, 32, 32, 3)]
+        self.dec_convs = [Deconv(f) for f in (64, 32, 32, 3)]
         self.dec_norms = [nn.BatchNorm(momentum=0.9) for _ in range(3)]
 
     def encode(self, x, train: bool = False, mask=None):
@@ -132,10 +129,10 @@ class StaxAE(nn.Module):
     code_size: int = CODE_SIZE
 
     def setup(self):
-        self.enc_convs = [_conv(f) for f in (32, 64, 32, 16)]
+        self.enc_convs = [Conv(f) for f in (32, 64, 32, 16)]
         self.enc_fc = nn.Dense(self.code_size)
         self.dec_fc = nn.Dense(256)
-        self.dec_convs = [_deconv(f) for f in (32, 64, 32, 3)]
+        self.dec_convs = [Deconv(f) for f in (32, 64, 32, 3)]
 
     def encode(self, x, train: bool = False, mask=None):
         for conv in self.enc_convs:
@@ -251,6 +248,16 @@ def _shuffled(key, mask):
     return order, mask.sum(dtype=jnp.int32)
 
 
+def _batches(order, n, bs: int):
+    """Minibatches of the first n entries of `order`: (their number, b -> (indices, valid))."""
+    padded = jnp.concatenate([order, jnp.zeros((bs,), order.dtype)])
+
+    def batch(b):
+        return jax.lax.dynamic_slice(padded, (b * bs,), (bs,)), (b * bs + jnp.arange(bs)) < n
+
+    return (n + bs - 1) // bs, batch
+
+
 def train(kind: str, s: AEState, key, render_states, mask, render: Callable, cfg: TrainConfig):
     """Train on the frames of the masked-in render states (N, R). `render` maps (B, R) render
     states to (B, 64, 64, 3) frames. Returns (state, epochs run, last training loss, last
@@ -266,37 +273,27 @@ def train(kind: str, s: AEState, key, render_states, mask, render: Callable, cfg
         train_mask = mask & ~val_mask
     else:
         train_mask, val_mask = mask, jnp.zeros_like(mask)
-
-    def minibatch(idx, valid):
-        return render(render_states[idx]), valid
+    n_val = val_mask.sum(dtype=jnp.int32)
+    n_val_batches, val_batch = _batches(jnp.argsort(~val_mask, stable=True), n_val, bs)
 
     def epoch(s, key):
-        order, n = _shuffled(key, train_mask)
-        n_batches = (n + bs - 1) // bs
-        padded = jnp.concatenate([order, jnp.zeros((bs,), order.dtype)])
+        n_batches, batch = _batches(*_shuffled(key, train_mask), bs)
 
         def body(b, carry):
             s, total = carry
-            idx = jax.lax.dynamic_slice(padded, (b * bs,), (bs,))
-            valid = (b * bs + jnp.arange(bs)) < n
-            frames, valid = minibatch(idx, valid)
-            s, loss = train_step(kind, s, frames, valid)
+            idx, valid = batch(b)
+            s, loss = train_step(kind, s, render(render_states[idx]), valid)
             return s, total + loss * valid.sum()
 
         s, total = jax.lax.fori_loop(0, n_batches, body, (s, jnp.float32(0)))
-        return s, total / jnp.maximum(n, 1)
+        return s, total / jnp.maximum(train_mask.sum(), 1)
 
     def validation_error(s):
-        order, n = _shuffled(jax.random.key(0), val_mask)
-        padded = jnp.concatenate([order, jnp.zeros((bs,), order.dtype)])
-
         def body(b, total):
-            idx = jax.lax.dynamic_slice(padded, (b * bs,), (bs,))
-            valid = (b * bs + jnp.arange(bs)) < n
-            frames = render(render_states[idx])
-            return total + jnp.where(valid, encode(kind, s, frames)[1], 0.0).sum()
+            idx, valid = val_batch(b)
+            return total + jnp.where(valid, encode(kind, s, render(render_states[idx]))[1], 0.0).sum()
 
-        return jax.lax.fori_loop(0, (n + bs - 1) // bs, body, jnp.float32(0)) / jnp.maximum(n, 1)
+        return jax.lax.fori_loop(0, n_val_batches, body, jnp.float32(0)) / jnp.maximum(n_val, 1)
 
     def cond(c):
         s, e, stopped, epochs, loss, val, key = c

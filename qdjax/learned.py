@@ -22,9 +22,6 @@ from envs.base import render_frames
 from qdjax import autoencoder as ae_lib
 from qdjax.population import Individuals
 
-ENCODE_CHUNK = 32  # render states per loop iteration when re-encoding archives (x K frames)
-
-
 def frame_chunk() -> int:
     """Frames encoded together: small on a CPU (memory), large on an accelerator (parallelism)."""
     return 128 if jax.default_backend() == "cpu" else 2048
@@ -34,12 +31,11 @@ def frame_chunk() -> int:
 class LearnedSpace:
     env: object
     kind: str  # autoencoder: "taxons" or "stax"
-    n_frames: int  # frames recorded per rollout (1: the final frame)
-    last_frame_only: bool  # describe with the final frame's code only (TAXONS, STAX_single)
+    n_frames: int  # frames recorded per rollout (1: the final frame, TAXONS and STAX_single)
 
     @property
     def descriptor_size(self) -> int:
-        return ae_lib.CODE_SIZE * (1 if self.last_frame_only else self.n_frames)
+        return ae_lib.CODE_SIZE * self.n_frames
 
     def render(self, render_states):
         return render_frames(self.env, render_states)
@@ -54,33 +50,30 @@ class LearnedSpace:
             z, e = ae_lib.encode(self.kind, ae, self.render(rs[None]))
             return z[0], e[0]
 
-        # At most FRAME_CHUNK frames are rendered and encoded at once: a generation of 200
+        # At most frame_chunk() frames are rendered and encoded at once: a generation of 200
         # genomes x 5 frames would otherwise hold GiBs of activations on a CPU.
         codes, errors = jax.lax.map(encode_one, flat, batch_size=frame_chunk())
-        codes = codes.reshape(lead + (k, -1))
-        errors = errors.reshape(lead + (k,))
-        if self.last_frame_only:
-            return codes[..., -1, :], errors[..., -1]
-        return codes.reshape(lead + (-1,)), errors.sum(-1)
+        return codes.reshape(lead + (-1,)), errors.reshape(lead + (k,)).sum(-1)
 
     def _describe_masked(self, ae, render_states, mask):
-        """`describe` of the masked-in entries of a large batch (N, K, R), ENCODE_CHUNK at a
+        """`describe` of the masked-in entries of a large batch (N, K, R), a chunk at a
         time: padding costs nothing, and nothing runs when the mask is empty. Returns the
         descriptors and surprise (N, ...), zero where masked out."""
         n = render_states.shape[0]
-        order = jnp.concatenate([jnp.argsort(~mask, stable=True), jnp.full((ENCODE_CHUNK,), n, jnp.int32)])
+        chunk = max(1, frame_chunk() // render_states.shape[1])  # entries per loop iteration: one encode batch
+        order = jnp.concatenate([jnp.argsort(~mask, stable=True), jnp.full((chunk,), n, jnp.int32)])
         count = mask.sum(dtype=jnp.int32)
         desc = jnp.zeros((n, self.descriptor_size), jnp.float32)
         surprise = jnp.zeros((n,), jnp.float32)
 
         def body(i, carry):
             desc, surprise = carry
-            idx = jax.lax.dynamic_slice_in_dim(order, i * ENCODE_CHUNK, ENCODE_CHUNK)
-            idx = jnp.where(i * ENCODE_CHUNK + jnp.arange(ENCODE_CHUNK) < count, idx, n)  # n: dropped
+            idx = jax.lax.dynamic_slice_in_dim(order, i * chunk, chunk)
+            idx = jnp.where(i * chunk + jnp.arange(chunk) < count, idx, n)  # n: dropped
             d, s = self.describe(ae, render_states[jnp.minimum(idx, n - 1)])
             return desc.at[idx].set(d, mode="drop"), surprise.at[idx].set(s, mode="drop")
 
-        return jax.lax.fori_loop(0, (count + ENCODE_CHUNK - 1) // ENCODE_CHUNK, body, (desc, surprise))
+        return jax.lax.fori_loop(0, (count + chunk - 1) // chunk, body, (desc, surprise))
 
     def reencode(self, ae: ae_lib.AEState, items, active):
         """[(Individuals, mask)] -> [Individuals] with the descriptor and surprise of the
@@ -99,9 +92,6 @@ class LearnedSpace:
         """Train on the frames of the masked render states (N, K, R) if `active`."""
         flat = render_states.reshape((-1, render_states.shape[-1]))
         fmask = jnp.repeat(mask, render_states.shape[1]) & active
-        if self.last_frame_only:  # only the final frames define the space
-            last = jnp.zeros(render_states.shape[:2], bool).at[:, -1].set(True).reshape(-1)
-            fmask = fmask & last
         return ae_lib.train(self.kind, ae, key, flat, fmask, self.render, cfg)
 
 

@@ -29,7 +29,8 @@ import numpy as np
 
 from envs.base import evaluate
 from qdjax import archive as archive_lib
-from qdjax import descriptors, genome, grid, novelty
+from qdjax import autoencoder as ae_lib
+from qdjax import descriptors, genome, grid, learned, novelty
 from qdjax.config import check_choice, check_int, fail
 from qdjax.population import Individuals, Progress, concat, empty_progress, take, top_indices
 from qdjax.selection import nsga2_select
@@ -94,9 +95,7 @@ class NSConfig:
         if self.selection in NEEDS_SURPRISE and not self.learned:
             fail("selection", self.selection, "needs a learned descriptor (descriptor=learned) for the surprise")
         if self.learned:
-            from qdjax.autoencoder import KINDS
-
-            check_choice("ae_kind", self.ae_kind, KINDS)
+            check_choice("ae_kind", self.ae_kind, ae_lib.KINDS)
             check_int("ae_frames", self.ae_frames, 1)
             check_choice("ae_schedule", self.ae_schedule, ("every", "growing"))
             check_int("ae_interval", self.ae_interval, 1)
@@ -175,9 +174,7 @@ class NoveltySearch:
         self.config = config.validate()
         c = self.config
         if c.learned:
-            from qdjax import learned
-
-            self.space = learned.LearnedSpace(env, c.ae_kind, c.ae_frames, c.ae_frames == 1)
+            self.space = learned.LearnedSpace(env, c.ae_kind, c.ae_frames)
             self.descriptor_size = self.space.descriptor_size
             self.n_samples = c.ae_frames
         else:
@@ -206,8 +203,6 @@ class NoveltySearch:
         )
 
     def init_learner(self, key):
-        from qdjax import learned
-
         c = self.config
         frames = c.ae_interval * c.offspring_size if c.ae_schedule == "every" else 0
         return learned.init_learner(self.space, key, frames, self.env.render_state_size)
@@ -306,8 +301,6 @@ class NoveltySearch:
     def _learn(self, s: NSState, offspring: Individuals, valid, key) -> NSState:
         """Remember the offspring's frames; when training is due, train on them and the
         archive's, then re-encode the population and the archive."""
-        from qdjax import learned
-
         c = self.config
         learner = learned.remember(s.learner, offspring.render_states, valid)
         rs = jnp.concatenate([learner.frames, s.archive.data.render_states])

@@ -21,6 +21,7 @@ import numpy as np
 
 import envs
 from qdjax import algorithms
+from qdjax import analysis
 from qdjax import io as qio
 from qdjax.progress import ProgressBar
 
@@ -281,8 +282,6 @@ def metrics_table(history: History, seeds) -> tuple[list[str], list[list]]:
 def learned_analysis(out: Path, algo, state, archive, seeds, plots: bool) -> dict:
     """For learned spaces: the learned-vs-ground-truth distance correlation of each seed's
     archive, and (with plots) reconstructions of the first seed's archived frames."""
-    from qdjax import analysis
-
     space = analysis.learned_space(algo)
     if space is None or archive is None:
         return {}

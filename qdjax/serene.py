@@ -35,7 +35,7 @@ import jax.numpy as jnp
 
 from qdjax import archive as archive_lib
 from qdjax import emitters as em
-from qdjax import grid, novelty
+from qdjax import grid, learned, novelty
 from qdjax import scheduler as sched
 from qdjax.config import check_choice, check_int, fail
 from qdjax.ns import NoveltySearch, NSConfig, learned_metrics
@@ -249,8 +249,6 @@ class Serene:
         """STAX: advance the training schedule by one exploration chunk; when due, train on the
         frames of the archives, the population and the last offspring, then re-encode everything
         stored."""
-        from qdjax import learned
-
         key, k = jax.random.split(s.key)
         rs = jnp.concatenate([s.archive.data.render_states, s.reward_archive.data.render_states,
                               s.population.render_states, s.offspring.render_states])
