@@ -8,11 +8,15 @@ Prints a table and writes JSON (default benchmarks/results/throughput_<device>.j
   python benchmarks/throughput.py                       # CPU-sized defaults, HardMaze
   python benchmarks/throughput.py --env all --generation-steps 0   # rollouts of every env
   python benchmarks/throughput.py --batches 200,32768,65536 --full-run 500000   # on a GPU
+  python benchmarks/throughput.py --generation-steps 10 --set unroll=4 --full-run 500000 --full-run-algos serene
+
+`--set key=value` applies to the generation and whole-run rows; XLA_FLAGS, if set, is recorded.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -26,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
 import qdjax  # noqa: E402
 from envs.base import evaluate  # noqa: E402
+from qdjax.algorithms import parse_settings  # noqa: E402
 from qdjax.run import Runner, device_name  # noqa: E402
 
 
@@ -67,10 +72,10 @@ def rollout_rows(env_name: str, batches, unrolls, repeats: int):
     return rows
 
 
-def generation_row(env_name: str, budget: int, steps: int, repeats: int):
+def generation_row(env_name: str, budget: int, steps: int, repeats: int, settings: dict):
     """Mean time of one NS generation inside a compiled chunk of `steps` generations."""
     env = envs.make_env(env_name)
-    algo = qdjax.make("ns", env, budget)
+    algo = qdjax.make("ns", env, budget, **settings)
     runner = Runner(algo, [0], chunk_steps=steps)
     state, _ = runner.init()
     compiled = runner._compile(state)
@@ -84,19 +89,22 @@ def generation_row(env_name: str, budget: int, steps: int, repeats: int):
     dt = float(np.median(times))
     lam = algo.config.offspring_size
     return {"kind": "ns_generation", "env": env_name, "batch": lam, "archive_capacity": algo.config.archive_capacity,
+            "unroll": algo.config.unroll, "settings": settings,
             "ms": dt * 1e3, "evals_per_s": lam / dt, "steps_per_s": lam * env.episode_length / dt}
 
 
-def full_run_row(algo_name: str, env_name: str, budget: int, seeds: int):
+def full_run_row(algo_name: str, env_name: str, budget: int, seeds: int, settings: dict):
     env = envs.make_env(env_name)
     t = time.perf_counter()
-    algo = qdjax.make(algo_name, env, budget)
+    algo = qdjax.make(algo_name, env, budget, **settings)
     runner = Runner(algo, list(range(seeds)))
     state, history = runner.init()
     state, history = runner.advance(state, history)
     jax.block_until_ready(state)
     wall = time.perf_counter() - t
     return {"kind": "full_run", "algo": algo_name, "env": env_name, "budget": budget, "seeds": seeds, "wall_s": wall,
+            "settings": settings, "unroll": algo.config.unroll,
+            "parallel_emitters": getattr(algo.config, "parallel_emitters", None),
             "compile_s": runner.compile_seconds, "evals_per_s": budget * seeds / wall,
             "coverage": [float(c) for c in history.final("coverage")]}
 
@@ -105,18 +113,21 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="hardmaze", help="comma-separated environments, or 'all' (rollout rows)")
     p.add_argument("--batches", default="200,1024,4096")
-    p.add_argument("--unroll", default="1")
+    p.add_argument("--unroll", default="1", help="comma-separated scan unrolls (rollout and generation rows)")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--generation-steps", type=int, default=10, help="generations per timed chunk (0: skip)")
     p.add_argument("--generation-budget", type=int, default=500_000, help="sizes the archive of the timed generation")
     p.add_argument("--full-run", type=int, default=0, help="also time whole runs of this budget (0: skip)")
     p.add_argument("--full-run-algos", default="ns", help="comma-separated algorithms for the whole runs")
     p.add_argument("--full-run-seeds", default="1", help="comma-separated seed counts (seeds run under vmap)")
+    p.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
+                   help="algorithm setting for the generation and whole-run rows (repeatable)")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
 
     device = device_name()
-    print(f"device: {device}  jax {jax.__version__}")
+    xla_flags = os.environ.get("XLA_FLAGS", "")
+    print(f"device: {device}  jax {jax.__version__}  XLA_FLAGS={xla_flags!r}")
     print(f"{'kind':<14} {'env':<10} {'batch':>7} {'unroll':>6} {'ms/call':>10} {'evals/s':>12} {'env steps/s':>12}")
     env_names = sorted(envs.ENVIRONMENTS) if a.env == "all" else a.env.split(",")
     out = Path(a.out) if a.out else Path(__file__).parent / "results" / f"throughput_{jax.devices()[0].platform}.json"
@@ -126,18 +137,23 @@ def main(argv=None):
     def keep(new_rows):
         # Rewritten after every row so that a run cut off by a time limit keeps what it measured.
         rows.extend(new_rows)
-        out.write_text(json.dumps({"device": device, "jax": jax.__version__, "rows": rows}, indent=2))
+        out.write_text(json.dumps({"device": device, "jax": jax.__version__, "xla_flags": xla_flags, "rows": rows},
+                                  indent=2))
 
     for name in env_names:
         keep(rollout_rows(name, [int(b) for b in a.batches.split(",")], [int(u) for u in a.unroll.split(",")], a.repeats))
     # Whole-search rows are for HardMaze when it is among them, else the first environment named.
     search_env = "hardmaze" if "hardmaze" in env_names else env_names[0]
     if a.generation_steps:
-        keep([report(generation_row(search_env, a.generation_budget, a.generation_steps, a.repeats))])
+        settings = parse_settings("ns", a.settings)
+        # One generation row per --unroll value, unless --set fixes it.
+        for unroll in [settings["unroll"]] if "unroll" in settings else [int(u) for u in a.unroll.split(",")]:
+            keep([report(generation_row(search_env, a.generation_budget, a.generation_steps, a.repeats,
+                                        {**settings, "unroll": unroll}))])
     if a.full_run:
         for algo_name in a.full_run_algos.split(","):
             for seeds in (int(s) for s in a.full_run_seeds.split(",")):
-                keep([report(full_run_row(algo_name, search_env, a.full_run, seeds))])
+                keep([report(full_run_row(algo_name, search_env, a.full_run, seeds, parse_settings(algo_name, a.settings)))])
     print(f"wrote {out}")
 
 

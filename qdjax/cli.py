@@ -43,7 +43,7 @@ def _list() -> None:
         print(f"  {name:<10} {doc}")
 
 
-def _split_settings(algo: str, env_name: str, items: list[str]):
+def split_settings(algo: str, env_name: str, items: list[str]):
     env_items = [i[len("env."):] for i in items if i.startswith("env.")]
     algo_items = [i for i in items if not i.startswith("env.")]
     if env_name not in envs.ENVIRONMENTS:
@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         algorithms.resolve(args.algo)
-        settings, env_params = _split_settings(args.algo, args.env, args.settings)
+        settings, env_params = split_settings(args.algo, args.env, args.settings)
         if args.seeds < 1:
             raise ValueError(f"--seeds={args.seeds} is invalid: must be >= 1")
         if args.chunk is not None and args.chunk < 1:

@@ -96,11 +96,11 @@ def empty_emitters(example: Individuals, capacity: int, pop_size: int, window: i
         history=jnp.zeros((capacity, window, pop_size)),
         init_mean=jnp.zeros((capacity,)),
         improvement=jnp.zeros((capacity,)),
-        archived_best=jnp.full((capacity,), -jnp.inf),
+        archived_best=jnp.full((capacity,), -jnp.inf, jnp.float32),
         best_novelty=jnp.zeros((capacity,)),
         novel_is_ancestor=jnp.ones((capacity,), bool),
         reservoir=jax.tree.map(z((capacity, reservoir)), example),
-        reservoir_key=jnp.full((capacity, reservoir), jnp.inf),
+        reservoir_key=jnp.full((capacity, reservoir), jnp.inf, jnp.float32),
     )
 
 
@@ -130,11 +130,11 @@ def new_emitters(key, ancestors: Individuals, sigma, pop_size: int, window: int,
         history=jnp.zeros((n, window, pop_size)),
         init_mean=jnp.zeros((n,)),
         improvement=jnp.zeros((n,)),
-        archived_best=jnp.full((n,), -jnp.inf),
+        archived_best=jnp.full((n,), -jnp.inf, jnp.float32),
         best_novelty=jnp.zeros((n,)),
         novel_is_ancestor=jnp.ones((n,), bool),
         reservoir=res,
-        reservoir_key=jnp.full((n, reservoir), jnp.inf),
+        reservoir_key=jnp.full((n, reservoir), jnp.inf, jnp.float32),
     )
 
 

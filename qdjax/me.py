@@ -121,6 +121,9 @@ class MAPElites:
         else:  # the initial genomes only seed the emitters, as in the authors' code
             keys = jax.random.split(k_cma, c.n_emitters)
             cma = jax.vmap(self.es.init, in_axes=(0, 0, None))(keys, first.genome, self.es_params)
+            # evosax leaves some scalars weak-typed; a checkpoint cannot restore that, and the
+            # resumed program's signature would differ (a recompilation).
+            cma = jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), cma)
         return MEState(key=key, grid=archive, progress=empty_progress(self.env).record(self.env, first, ones), cma=cma)
 
     def _parents(self, key, archive, n):

@@ -35,6 +35,13 @@ from qdjax.config import check_choice, check_int, fail
 from qdjax.population import Individuals, Progress, concat, empty_progress, take, top_indices
 from qdjax.selection import nsga2_select
 
+def default_unroll() -> int:
+    """1 on a CPU (unrolling only grows the program there); on an accelerator, where a batch of a
+    few hundred genomes is bound by the launches of each loop iteration, UNROLL_ACCELERATOR."""
+    return 1 if jax.default_backend() == "cpu" else UNROLL_ACCELERATOR
+
+
+UNROLL_ACCELERATOR = 1
 SELECTIONS = ("novelty", "nsga_reward", "surprise", "alternate", "nsga_surprise")
 NEEDS_SURPRISE = ("surprise", "alternate", "nsga_surprise")
 
@@ -67,6 +74,9 @@ class NSConfig:
     ae_epochs: int = 5  # epochs per training (at most, with validation)
     ae_validation: float = 0.0  # share held out for early stopping (STAX: 0.2)
     novelty_warmup: int = 30  # generations of novelty only before selection="alternate" starts
+    # Env steps per iteration of the compiled rollout loop: fewer, larger iterations cut the
+    # per-iteration launch cost that bounds small batches on a GPU. 0 = automatic (see validate).
+    unroll: int = 0
 
     @property
     def learned(self) -> bool:
@@ -124,7 +134,8 @@ class NSConfig:
                 fail(name, p, "must be a probability in (0, 1]")
         if not self.genome_low < self.genome_high:
             fail("genome_low", self.genome_low, f"must be < genome_high ({self.genome_high})")
-        return self
+        check_int("unroll", self.unroll, 0)
+        return dataclasses.replace(self, unroll=self.unroll or default_unroll())
 
 
 @flax.struct.dataclass
@@ -189,7 +200,7 @@ class NoveltySearch:
     def evaluate(self, key, genomes, learner=None) -> Individuals:
         """Roll out and describe a batch of genomes (with the learner's autoencoder if learned)."""
         c = self.config
-        rollout = evaluate(self.env, genomes, n_samples=self.n_samples, with_render=c.learned)
+        rollout = evaluate(self.env, genomes, n_samples=self.n_samples, with_render=c.learned, unroll=c.unroll)
         if c.learned:
             desc, surprise = self.space.describe(learner.ae, rollout.render_states)
             return Individuals(genome=genomes, descriptor=desc, point=rollout.descriptor, reward=rollout.reward,

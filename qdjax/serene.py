@@ -67,7 +67,7 @@ class SereneConfig(NSConfig):
         return math.ceil((self.budget - self.pop_size) / self.chunk_size)
 
     def validate(self) -> "SereneConfig":
-        NSConfig.validate(self)
+        self = NSConfig.validate(self)
         if self.search != "novelty":
             fail("search", self.search, "SERENE explores with novelty search")
         for name, lo in [("chunk_size", 1), ("emitter_pop", 1), ("emitter_offspring_per_parent", 1),
@@ -245,6 +245,16 @@ class Serene:
         s = s.replace(counts=s.counts.replace(explore_chunks=s.counts.explore_chunks + 1))
         return self._learn(s) if self.config.learned else s
 
+    def stored(self, s: SereneState) -> list:
+        """Everything described in the learned space, as (Individuals, mask): what a training
+        re-encodes (population, offspring, archives, candidates, every emitter's ancestor,
+        population and novelty buffer)."""
+        e = s.emitters
+        return [(s.population, jnp.ones_like(s.spawned)), (s.offspring, s.offspring_valid),
+                (s.archive.data, s.archive.mask), (s.reward_archive.data, s.reward_archive.mask),
+                (s.candidates.ancestor, s.candidates.valid), (e.ancestor, e.active), (e.pop, e.active[:, None]),
+                (e.reservoir, e.active[:, None] & jnp.isfinite(e.reservoir_key))]
+
     def _learn(self, s: SereneState) -> SereneState:
         """STAX: advance the training schedule by one exploration chunk; when due, train on the
         frames of the archives, the population and the last offspring, then re-encode everything
@@ -253,13 +263,9 @@ class Serene:
         rs = jnp.concatenate([s.archive.data.render_states, s.reward_archive.data.render_states,
                               s.population.render_states, s.offspring.render_states])
         mask = jnp.concatenate([s.archive.mask, s.reward_archive.mask, jnp.ones_like(s.spawned), s.offspring_valid])
-        e = s.emitters
-        stored = [(s.population, jnp.ones_like(s.spawned)), (s.offspring, s.offspring_valid),
-                  (s.archive.data, s.archive.mask), (s.reward_archive.data, s.reward_archive.mask),
-                  (s.candidates.ancestor, s.candidates.valid), (e.ancestor, e.active), (e.pop, e.active[:, None]),
-                  (e.reservoir, e.active[:, None] & jnp.isfinite(e.reservoir_key))]
-        learner, new = learned.update(self.ns.space, self.config, s.learner, k, rs, mask, stored)
+        learner, new = learned.update(self.ns.space, self.config, s.learner, k, rs, mask, self.stored(s))
         population, offspring, archive, reward_archive, candidates, ancestor, pop, reservoir = new
+        e = s.emitters
         return s.replace(key=key, learner=learner, population=population, offspring=offspring,
                          archive=s.archive.replace(data=archive), reward_archive=s.reward_archive.replace(data=reward_archive),
                          candidates=s.candidates.replace(ancestor=candidates),

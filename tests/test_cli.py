@@ -186,3 +186,19 @@ def test_reward_aware_algorithms_write_their_plots_and_summary(capsys, tmp_path,
             assert np.all(r["reward"] > 0)
     for png in ("archive.png", "coverage.png", "rewards.png", "budget_split.png"):
         assert (out / png).exists()
+
+
+@pytest.mark.parametrize("algo", ["ns", "serene", "me", "cma_me", "taxons", "stax"])
+def test_states_have_no_weak_types_so_a_resumed_run_reuses_its_compiled_program(algo):
+    # A checkpoint stores plain dtypes; a weak-typed leaf would come back strong, change the
+    # program's signature and miss the compilation cache (a STAX compile is minutes).
+    import jax
+
+    import envs
+    import qdjax
+
+    env = envs.make_env("point2d", episode_length=10)
+    settings = {} if algo in ("me", "cma_me") else {"pop_size": 20}
+    shapes = jax.eval_shape(qdjax.make(algo, env, 2000, **settings).init, jax.random.key(0))
+    weak = [jax.tree_util.keystr(p) for p, x in jax.tree_util.tree_leaves_with_path(shapes) if x.weak_type]
+    assert weak == []
