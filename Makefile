@@ -1,11 +1,12 @@
 # Two entry points, each creating its own virtual environment on first use:
 #   make demo   run Novelty Search on HardMaze (2 seeds, 20,000 evaluations each) on the CPU
+#   make demo-stax   a short STAX run on Curling (10,000 evaluations; about 6 minutes on 2 cores)
 #   make test   run the test suite
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test bench clean
+.PHONY: demo demo-stax test bench clean
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -17,6 +18,10 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/activate
 
 demo: $(VENV)/.installed
 	$(BIN)/qdjax run ns hardmaze --budget 20000 --seeds 2 --out runs/demo --overwrite
+
+demo-stax: $(VENV)/.installed
+	$(BIN)/qdjax run stax curling --budget 10000 --set ae_epochs=5 --set env.episode_length=200 \
+		--out runs/demo-stax --overwrite --compile-cache runs/.xla-cache
 
 # The learned-space tests run in their own process: their autoencoder programs would otherwise
 # add to the memory that the rest of the suite's compiled programs keep (CI has 24 GiB).

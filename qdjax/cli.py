@@ -28,6 +28,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--chunk", type=int, default=None, help="steps per compiled chunk (default: about 2%% of the run)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    r.add_argument("--compile-cache", default=None, metavar="DIR",
+                   help="keep compiled programs in DIR (JAX's persistent cache): a rerun or --resume of the same "
+                        "run loads them instead of compiling again (a learned-space run compiles for minutes)")
     return p
 
 
@@ -67,6 +70,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.chunk is not None and args.chunk < 1:
             raise ValueError(f"--chunk={args.chunk} is invalid: must be >= 1")
         from qdjax.run import run_to_dir
+
+        if args.compile_cache:
+            import jax
+
+            jax.config.update("jax_compilation_cache_dir", args.compile_cache)
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
         summary = run_to_dir(
             args.algo, args.env, args.budget, range(args.first_seed, args.first_seed + args.seeds), args.out,

@@ -202,3 +202,19 @@ def test_states_have_no_weak_types_so_a_resumed_run_reuses_its_compiled_program(
     shapes = jax.eval_shape(qdjax.make(algo, env, 2000, **settings).init, jax.random.key(0))
     weak = [jax.tree_util.keystr(p) for p, x in jax.tree_util.tree_leaves_with_path(shapes) if x.weak_type]
     assert weak == []
+
+
+def test_compile_cache_keeps_the_compiled_programs(tmp_path):
+    # In a child process: the cache is JAX-global configuration, not to leak into other tests.
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    cache = tmp_path / "cache"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    argv = [sys.executable, "-m", "qdjax.cli", "run", "ns", "hardmaze", *TINY, "--no-plots", "--out", str(tmp_path / "run"),
+            "--compile-cache", str(cache)]
+    done = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert any(cache.iterdir())
