@@ -35,7 +35,8 @@ import qdjax  # noqa: E402
 from envs.base import evaluate  # noqa: E402
 from qdjax import io as qio  # noqa: E402
 from qdjax.cli import split_settings  # noqa: E402
-from qdjax.run import Runner, device_name, load_checkpoint, save_checkpoint  # noqa: E402
+from qdjax.run import Runner, device_name, load_checkpoint, save_checkpoint, use_compile_cache  # noqa: E402
+from throughput import timed  # noqa: E402  (this script's folder is on sys.path)
 
 STEP_FIELDS = ("seconds", "evaluations", "explored", "exploited", "trained", "epochs", "stored")
 
@@ -44,16 +45,6 @@ def peak_memory_mib() -> float | None:
     stats = jax.devices()[0].memory_stats() or {}
     peak = stats.get("peak_bytes_in_use")
     return None if peak is None else peak / 2**20
-
-
-def call_seconds(fn, *args, repeats: int = 5) -> float:
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
 
 
 def step_row(prev: dict, metrics: dict, seconds: float, population: int) -> list:
@@ -83,7 +74,7 @@ def component_times(algo, state) -> dict:
     c, env, space = algo.config, algo.env, algo.ns.space
     reencode = jax.jit(lambda s: space.reencode(s.learner.ae, algo.stored(s), jnp.bool_(True)))
     stored = sum(int(np.asarray(m).sum()) for _, m in algo.stored(s))
-    out = {"reencode_s": call_seconds(reencode, s, repeats=3), "reencode_stored": stored}
+    out = {"reencode_s": timed(reencode, s, repeats=3)[1], "reencode_stored": stored}
     for name, batch in [("generation", c.offspring_size), ("emitters", c.parallel_emitters * c.emitter_pop * c.emitter_offspring_per_parent)]:
         genomes = jax.random.uniform(jax.random.key(batch), (batch, env.controller.genome_size), minval=c.genome_low,
                                      maxval=c.genome_high)
@@ -91,8 +82,8 @@ def component_times(algo, state) -> dict:
         render_states = roll(genomes).render_states
         describe = jax.jit(lambda rs: space.describe(s.learner.ae, rs))
         out[f"{name}_batch"] = batch
-        out[f"{name}_rollout_s"] = call_seconds(roll, genomes)
-        out[f"{name}_encode_s"] = call_seconds(describe, render_states)
+        out[f"{name}_rollout_s"] = timed(roll, genomes)[1]
+        out[f"{name}_encode_s"] = timed(describe, render_states)[1]
     return out
 
 
@@ -130,8 +121,7 @@ def main(argv=None):
     p.add_argument("--out", default=None, help="JSON (default benchmarks/results/stax_run_<env>_<platform>.json)")
     a = p.parse_args(argv)
     if a.compile_cache:
-        jax.config.update("jax_compilation_cache_dir", a.compile_cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        use_compile_cache(a.compile_cache)
     start = time.perf_counter()
     settings, env_params = split_settings(a.algo, a.env, a.settings)
     env = envs.make_env(a.env, **env_params)

@@ -69,13 +69,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--seeds={args.seeds} is invalid: must be >= 1")
         if args.chunk is not None and args.chunk < 1:
             raise ValueError(f"--chunk={args.chunk} is invalid: must be >= 1")
-        from qdjax.run import run_to_dir
+        from qdjax.run import run_to_dir, use_compile_cache
 
         if args.compile_cache:
-            import jax
-
-            jax.config.update("jax_compilation_cache_dir", args.compile_cache)
-            jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+            use_compile_cache(args.compile_cache)
 
         summary = run_to_dir(
             args.algo, args.env, args.budget, range(args.first_seed, args.first_seed + args.seeds), args.out,

@@ -35,13 +35,15 @@ from qdjax.config import check_choice, check_int, fail
 from qdjax.population import Individuals, Progress, concat, empty_progress, take, top_indices
 from qdjax.selection import nsga2_select
 
+UNROLL_ACCELERATOR = 1  # the rollout unroll off a CPU (unroll=0); 4 is to be measured (README)
+
+
 def default_unroll() -> int:
     """1 on a CPU (unrolling only grows the program there); on an accelerator, where a batch of a
     few hundred genomes is bound by the launches of each loop iteration, UNROLL_ACCELERATOR."""
     return 1 if jax.default_backend() == "cpu" else UNROLL_ACCELERATOR
 
 
-UNROLL_ACCELERATOR = 1
 SELECTIONS = ("novelty", "nsga_reward", "surprise", "alternate", "nsga_surprise")
 NEEDS_SURPRISE = ("surprise", "alternate", "nsga_surprise")
 

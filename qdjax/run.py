@@ -28,6 +28,13 @@ from qdjax.progress import ProgressBar
 CHECKPOINT = "checkpoint.npz"
 
 
+def use_compile_cache(folder: str | Path) -> None:
+    """Keep compiled programs in `folder` (JAX's persistent cache): a rerun or resume of the same
+    run loads them instead of compiling again."""
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def device_name() -> str:
     """The accelerator's name, or the CPU's model and core count."""
     d = jax.devices()[0]

@@ -3,10 +3,17 @@ to clobber results, atomic writes, the files of a finished run, and resume."""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
+import envs
+import qdjax
 import qdjax.run
 from qdjax import cli
 from qdjax import io as qio
@@ -192,11 +199,6 @@ def test_reward_aware_algorithms_write_their_plots_and_summary(capsys, tmp_path,
 def test_states_have_no_weak_types_so_a_resumed_run_reuses_its_compiled_program(algo):
     # A checkpoint stores plain dtypes; a weak-typed leaf would come back strong, change the
     # program's signature and miss the compilation cache (a STAX compile is minutes).
-    import jax
-
-    import envs
-    import qdjax
-
     env = envs.make_env("point2d", episode_length=10)
     settings = {} if algo in ("me", "cma_me") else {"pop_size": 20}
     shapes = jax.eval_shape(qdjax.make(algo, env, 2000, **settings).init, jax.random.key(0))
@@ -206,11 +208,6 @@ def test_states_have_no_weak_types_so_a_resumed_run_reuses_its_compiled_program(
 
 def test_compile_cache_keeps_the_compiled_programs(tmp_path):
     # In a child process: the cache is JAX-global configuration, not to leak into other tests.
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
-
     cache = tmp_path / "cache"
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     argv = [sys.executable, "-m", "qdjax.cli", "run", "ns", "hardmaze", *TINY, "--no-plots", "--out", str(tmp_path / "run"),
