@@ -1,6 +1,6 @@
 """Compile time and speed of two formulations of the HardMaze time step (diagnostic).
 
-library     the library's: walls as an array axis with min/any reductions, MLP as multiply-sum
+library     the library's: walls as an array axis with min/any reductions, MLP inputs added one by one
 unrolled    loops over walls and MLP units unrolled at trace time (purely elementwise)
   python benchmarks/compile_probe.py VARIANT BATCH [T]
 """

@@ -54,9 +54,13 @@ class MLPController:
     def __call__(self, params, obs, t=None):
         x = obs
         for w, b in params:
-            # Broadcast-multiply-and-sum rather than a matmul: under vmap over genomes a matmul
-            # becomes many tiny batched GEMMs, this a small fused reduction.
-            x = squash((x[..., :, None] * w).sum(-2) + b)
+            # The products are added one input at a time: under vmap over genomes a matmul
+            # becomes tiny batched GEMMs and a .sum() a reduction, each its own GPU kernel per
+            # layer and time step, while this stays elementwise and fuses with the env's step.
+            acc = b + x[..., 0, None] * w[0]
+            for i in range(1, w.shape[0]):
+                acc = acc + x[..., i, None] * w[i]
+            x = squash(acc)
         return x
 
 

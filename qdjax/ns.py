@@ -35,7 +35,9 @@ from qdjax.config import check_choice, check_int, fail
 from qdjax.population import Individuals, Progress, concat, empty_progress, take, top_indices
 from qdjax.selection import nsga2_select
 
-UNROLL_ACCELERATOR = 1  # the rollout unroll off a CPU (unroll=0); 4 is to be measured (README)
+# The rollout unroll off a CPU (unroll=0). Measured on an H100 (README): an NS generation on HardMaze
+# takes 18.5 ms at 4 against 28.5 ms at 1.
+UNROLL_ACCELERATOR = 4
 
 
 def default_unroll() -> int:

@@ -42,6 +42,11 @@ from qdjax.ns import NoveltySearch, NSConfig, learned_metrics
 from qdjax.population import Individuals, Progress, concat, empty_progress, take
 from qdjax.selection import pareto_ranks
 
+# Emitters in lockstep off a CPU (parallel_emitters=0). A GPU rollout is launch-bound up to
+# thousands of genomes (HardMaze on an H100: 27 ms at 200, 45 ms at 32,768), so fewer, fuller
+# emitter batches are faster: a 500,000-evaluation HardMaze run takes 75.5 s with 16 (README).
+PARALLEL_EMITTERS_ACCELERATOR = 16
+
 
 @dataclasses.dataclass(frozen=True)
 class SereneConfig(NSConfig):
@@ -49,7 +54,7 @@ class SereneConfig(NSConfig):
     emitter_pop: int = 6
     emitter_offspring_per_parent: int = 2  # 12 offspring per emitter generation
     bootstrap_generations: int = 5
-    parallel_emitters: int = 0  # E; 0 = automatic: 1 on a CPU, 8 on an accelerator
+    parallel_emitters: int = 0  # E; 0 = automatic: 1 on a CPU, PARALLEL_EMITTERS_ACCELERATOR elsewhere
     max_emitters: int = 128  # capacity of the emitter set
     max_candidates: int = 256  # capacity of the candidate buffer
     reward_archive_capacity: int = 0  # 0 = automatic: min(budget, 5000); when full the best are kept
@@ -80,7 +85,7 @@ class SereneConfig(NSConfig):
         check_choice("scheduler", self.scheduler, sched.SCHEDULERS)
         if not 0.0 <= self.explore_prob <= 1.0:
             fail("explore_prob", self.explore_prob, "must be a probability in [0, 1]")
-        e = self.parallel_emitters or (1 if jax.default_backend() == "cpu" else 8)
+        e = self.parallel_emitters or (1 if jax.default_backend() == "cpu" else PARALLEL_EMITTERS_ACCELERATOR)
         if e > self.max_emitters:
             fail("parallel_emitters", e, f"must be <= max_emitters ({self.max_emitters})")
         cap = self.reward_archive_capacity or min(self.budget, 5_000)

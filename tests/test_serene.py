@@ -136,3 +136,16 @@ def test_serene_on_curling_exploits_without_losing_exploration():
     best_serene = hs.final("max_reward").sum(1).mean()
     best_ns = hn.final("max_reward").sum(1).mean()
     assert best_serene > best_ns, (best_serene, best_ns)
+
+
+def test_automatic_settings_follow_the_backend(point, monkeypatch):
+    """unroll=0 and parallel_emitters=0 pick the thesis' serial values on a CPU and the batched
+    ones on an accelerator; explicit values are kept."""
+    from qdjax import ns, serene
+    cpu = qdjax.make("serene", point, budget=2000, **SMALL).config
+    assert (cpu.unroll, cpu.parallel_emitters) == (1, 1)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    gpu = qdjax.make("serene", point, budget=2000, **SMALL).config
+    assert (gpu.unroll, gpu.parallel_emitters) == (ns.UNROLL_ACCELERATOR, serene.PARALLEL_EMITTERS_ACCELERATOR)
+    kept = qdjax.make("serene", point, budget=2000, unroll=2, parallel_emitters=3, **SMALL).config
+    assert (kept.unroll, kept.parallel_emitters) == (2, 3)
