@@ -9,6 +9,14 @@ import dataclasses
 import typing
 from typing import Any, Iterable
 
+import jax
+
+
+def per_backend(cpu: Any, accelerator: Any) -> Any:
+    """The value of an automatic setting for the backend JAX runs on: on a CPU the serial or
+    memory-saving choice, on an accelerator the batched one that fills it."""
+    return cpu if jax.default_backend() == "cpu" else accelerator
+
 
 def fail(field: str, value: Any, allowed: str) -> typing.NoReturn:
     raise ValueError(f"{field}={value!r} is invalid: {allowed}")

@@ -20,11 +20,11 @@ import jax.numpy as jnp
 
 from envs.base import render_frames
 from qdjax import autoencoder as ae_lib
-from qdjax.population import Individuals
+from qdjax.config import per_backend
 
 def frame_chunk() -> int:
     """Frames encoded together: small on a CPU (memory), large on an accelerator (parallelism)."""
-    return 128 if jax.default_backend() == "cpu" else 2048
+    return per_backend(128, 2048)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -25,27 +25,19 @@ from typing import Any
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from envs.base import evaluate
 from qdjax import archive as archive_lib
 from qdjax import autoencoder as ae_lib
 from qdjax import descriptors, genome, grid, learned, novelty
-from qdjax.config import check_choice, check_int, fail
+from qdjax.config import check_choice, check_int, fail, per_backend
 from qdjax.population import Individuals, Progress, concat, empty_progress, take, top_indices
 from qdjax.selection import nsga2_select
 
-# The rollout unroll off a CPU (unroll=0). Measured on an H100 (README): an NS generation on HardMaze
-# takes 18.5 ms at 4 against 28.5 ms at 1.
+# The rollout unroll off a CPU (unroll=0; on a CPU 1, as unrolling only grows the program). A batch
+# of a few hundred genomes on an accelerator is bound by the launches of each loop iteration:
+# measured on an H100 (README), an NS generation on HardMaze takes 18.5 ms at 4 against 28.5 ms at 1.
 UNROLL_ACCELERATOR = 4
-
-
-def default_unroll() -> int:
-    """1 on a CPU (unrolling only grows the program there); on an accelerator, where a batch of a
-    few hundred genomes is bound by the launches of each loop iteration, UNROLL_ACCELERATOR."""
-    return 1 if jax.default_backend() == "cpu" else UNROLL_ACCELERATOR
-
-
 SELECTIONS = ("novelty", "nsga_reward", "surprise", "alternate", "nsga_surprise")
 NEEDS_SURPRISE = ("surprise", "alternate", "nsga_surprise")
 
@@ -139,7 +131,7 @@ class NSConfig:
         if not self.genome_low < self.genome_high:
             fail("genome_low", self.genome_low, f"must be < genome_high ({self.genome_high})")
         check_int("unroll", self.unroll, 0)
-        return dataclasses.replace(self, unroll=self.unroll or default_unroll())
+        return dataclasses.replace(self, unroll=self.unroll or per_backend(1, UNROLL_ACCELERATOR))
 
 
 @flax.struct.dataclass

@@ -37,7 +37,7 @@ from qdjax import archive as archive_lib
 from qdjax import emitters as em
 from qdjax import grid, learned, novelty
 from qdjax import scheduler as sched
-from qdjax.config import check_choice, check_int, fail
+from qdjax.config import check_choice, check_int, fail, per_backend
 from qdjax.ns import NoveltySearch, NSConfig, learned_metrics
 from qdjax.population import Individuals, Progress, concat, empty_progress, take
 from qdjax.selection import pareto_ranks
@@ -85,7 +85,7 @@ class SereneConfig(NSConfig):
         check_choice("scheduler", self.scheduler, sched.SCHEDULERS)
         if not 0.0 <= self.explore_prob <= 1.0:
             fail("explore_prob", self.explore_prob, "must be a probability in [0, 1]")
-        e = self.parallel_emitters or (1 if jax.default_backend() == "cpu" else PARALLEL_EMITTERS_ACCELERATOR)
+        e = self.parallel_emitters or per_backend(1, PARALLEL_EMITTERS_ACCELERATOR)
         if e > self.max_emitters:
             fail("parallel_emitters", e, f"must be <= max_emitters ({self.max_emitters})")
         cap = self.reward_archive_capacity or min(self.budget, 5_000)

@@ -10,6 +10,7 @@ import pytest
 
 import envs
 import qdjax
+from qdjax import ns, serene
 from qdjax.run import run_search
 
 SMALL = dict(pop_size=20, chunk_size=120, max_emitters=16, max_candidates=32, sigma=0.3)  # lambda = 40: 3 generations per chunk
@@ -143,7 +144,6 @@ def test_serene_on_curling_exploits_without_losing_exploration():
 def test_automatic_settings_follow_the_backend(point, monkeypatch):
     """unroll=0 and parallel_emitters=0 pick the thesis' serial values on a CPU and the batched
     ones on an accelerator; explicit values are kept."""
-    from qdjax import ns, serene
     cpu = qdjax.make("serene", point, budget=2000, **SMALL).config
     assert (cpu.unroll, cpu.parallel_emitters) == (1, 1)
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
