@@ -118,6 +118,8 @@ def main(argv=None):
     p.add_argument("--resume", action="store_true")
     p.add_argument("--time-limit", type=float, default=float("inf"), help="checkpoint and stop after this many seconds")
     p.add_argument("--compile-cache", default=None, help="JAX persistent compilation cache folder")
+    p.add_argument("--no-partial-report", action="store_true",
+                   help="on --time-limit, only checkpoint (skip timing the parts of a step for the run so far)")
     p.add_argument("--out", default=None, help="JSON (default benchmarks/results/stax_run_<env>_<platform>.json)")
     a = p.parse_args(argv)
     if a.compile_cache:
@@ -174,8 +176,10 @@ def main(argv=None):
         print("stopped before the first step (time limit); continue with --resume", flush=True)
         return 1
     if not done():
-        print(f"stopped at {steps[-1][1]} evaluations (time limit); continue with --resume. "
-              "Timing the parts of a step for the run so far.", flush=True)
+        print(f"stopped at {steps[-1][1]} evaluations (time limit); continue with --resume.", flush=True)
+        if a.no_partial_report:
+            return 1
+        print("Timing the parts of a step for the run so far.", flush=True)
 
     arr = np.asarray(steps, dtype=np.float64)
     parts = component_times(algo, state)

@@ -200,9 +200,9 @@ def train_step(kind: str, s: AEState, frames, mask):
     def loss_fn(params):
         variables = {"params": params, **({"batch_stats": s.batch_stats} if s.batch_stats else {})}
         if s.batch_stats:
-            (z, y), updates = module.apply(variables, frames, True, mask, mutable=["batch_stats"])
+            (_, y), updates = module.apply(variables, frames, True, mask, mutable=["batch_stats"])
         else:
-            (z, y), updates = module.apply(variables, frames, True, mask), {}
+            (_, y), updates = module.apply(variables, frames, True, mask), {}
         return (frame_errors(frames, y) * weight).sum(), updates
 
     (loss, updates), grads = jax.value_and_grad(loss_fn, has_aux=True)(s.params)

@@ -345,7 +345,7 @@ def test_arena_rule_any_joint(env, step, violations):
     pts = fk(q)
     assert pts[12, 1] == pytest.approx(0.999, abs=1e-12) and np.delete(pts[:, 1], 12).max() < 0.98
     assert np.minimum(pts[-1], 1 - pts[-1]).min() > 0.12 and ref_rules(pts, pts[-1]) == set()
-    s = _check_step(env, step, q, np.r_[1.0, np.zeros(N - 1)], np.zeros(N), "arena", 0)
+    _check_step(env, step, q, np.r_[1.0, np.zeros(N - 1)], np.zeros(N), "arena", 0)
     moved = fk(q + np.r_[0.01, np.zeros(N - 1)])
     assert np.nonzero(moved[:, 1] >= 1.0)[0].tolist() == [12]  # only joint 12 left
     _check_step(env, step, q, np.r_[-1.0, np.zeros(N - 1)], np.zeros(N), None, None)

@@ -1,6 +1,4 @@
 """Non-dominated sorting, crowding distance and NSGA-II selection against brute-force numpy."""
-import itertools
-
 import jax.numpy as jnp
 import numpy as np
 import pytest
