@@ -9,8 +9,10 @@ encoding of new genomes are timed per call (an NS generation of 200, an emitter 
 and multiplied by the number of such calls. Peak device memory comes from the allocator.
 
 The run checkpoints (state, history, step times) every minute and on --time-limit, so that a run
-longer than one call can go on with --resume (a stopped run still reports its time so far); the compiled program can be kept between calls
-with --compile-cache DIR (a second call then loads it instead of compiling again).
+longer than one call can go on with --resume (a stopped run still reports its time so far, unless
+--no-partial-report); the compiled program can be kept between calls with --compile-cache DIR (a
+second call on the same machine then loads it instead of compiling again; on another machine of
+the same kind it was seen to miss).
 
   python benchmarks/stax_run.py --budget 500000 --work runs/stax500k --time-limit 540
   python benchmarks/stax_run.py --budget 500000 --work runs/stax500k --time-limit 540 --resume

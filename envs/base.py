@@ -40,6 +40,9 @@ class Env(Protocol):
     render_state_size: int
     #: True when an episode can end before `episode_length` (`done` must then be meaningful).
     can_terminate: bool
+    #: Optional: env steps per iteration of the rollout loop on an accelerator (`unroll=0`);
+    #: 1 when absent. Unrolling cuts launches per step but multiplies the compiled program.
+    accelerator_unroll: int
 
     def reset(self) -> Any: ...
 
@@ -157,6 +160,11 @@ def rollout(env: Env, genome, n_samples: int = 1, with_render: bool = False, unr
         render_states=jnp.concatenate(render_states),
         steps=steps,
     )
+
+
+def accelerator_unroll(env: Env) -> int:
+    """The env's rollout unroll on an accelerator: its `accelerator_unroll`, else 1."""
+    return int(getattr(env, "accelerator_unroll", 1))
 
 
 def evaluate(env: Env, genomes, n_samples: int = 1, with_render: bool = False, unroll: int = 1) -> Rollout:

@@ -65,6 +65,8 @@ class HardMaze:
     reward_radii: ClassVar[np.ndarray] = np.array([50.0, 50.0], np.float32)
     render_state_size: ClassVar[int] = 2
     can_terminate: ClassVar[bool] = False
+    # Measured on an H100 (README): an NS generation of 200 takes 18.5 ms unrolled 4x, 28.5 ms not.
+    accelerator_unroll: ClassVar[int] = 4
     y_down: ClassVar[bool] = True  # image rows grow with the descriptor's y
     world_size: ClassVar[float] = WORLD_SIZE
     #: Drawn larger than the body (radius 10 = one pixel at 64x64) so that it stays visible.

@@ -26,7 +26,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from envs.base import evaluate
+from envs.base import accelerator_unroll, evaluate
 from qdjax import archive as archive_lib
 from qdjax import autoencoder as ae_lib
 from qdjax import descriptors, genome, grid, learned, novelty
@@ -34,10 +34,6 @@ from qdjax.config import check_choice, check_int, fail, per_backend
 from qdjax.population import Individuals, Progress, concat, empty_progress, take, top_indices
 from qdjax.selection import nsga2_select
 
-# The rollout unroll off a CPU (unroll=0; on a CPU 1, as unrolling only grows the program). A batch
-# of a few hundred genomes on an accelerator is bound by the launches of each loop iteration:
-# measured on an H100 (README), an NS generation on HardMaze takes 18.5 ms at 4 against 28.5 ms at 1.
-UNROLL_ACCELERATOR = 4
 SELECTIONS = ("novelty", "nsga_reward", "surprise", "alternate", "nsga_surprise")
 NEEDS_SURPRISE = ("surprise", "alternate", "nsga_surprise")
 
@@ -71,7 +67,8 @@ class NSConfig:
     ae_validation: float = 0.0  # share held out for early stopping (STAX: 0.2)
     novelty_warmup: int = 30  # generations of novelty only before selection="alternate" starts
     # Env steps per iteration of the compiled rollout loop: fewer, larger iterations cut the
-    # per-iteration launch cost that bounds small batches on a GPU. 0 = automatic (see validate).
+    # per-iteration launch cost that bounds small batches on a GPU, but multiply the program that
+    # is compiled. 0 = automatic (see with_automatic_unroll).
     unroll: int = 0
 
     @property
@@ -131,7 +128,13 @@ class NSConfig:
         if not self.genome_low < self.genome_high:
             fail("genome_low", self.genome_low, f"must be < genome_high ({self.genome_high})")
         check_int("unroll", self.unroll, 0)
-        return dataclasses.replace(self, unroll=self.unroll or per_backend(1, UNROLL_ACCELERATOR))
+        return self
+
+    def with_automatic_unroll(self, env) -> "NSConfig":
+        """`unroll=0` resolved for `env`: 1 on a CPU (unrolling only grows the program), the env's
+        `accelerator_unroll` elsewhere (1 unless measured to pay: at 4, STAX on Curling took 341 s
+        to compile on an H100, for rollouts 2 % faster)."""
+        return self if self.unroll else dataclasses.replace(self, unroll=per_backend(1, accelerator_unroll(env)))
 
 
 @flax.struct.dataclass
@@ -178,8 +181,7 @@ class NoveltySearch:
 
     def __init__(self, env, config: NSConfig):
         self.env = env
-        self.config = config.validate()
-        c = self.config
+        self.config = c = config.validate().with_automatic_unroll(env)
         if c.learned:
             self.space = learned.LearnedSpace(env, c.ae_kind, c.ae_frames)
             self.descriptor_size = self.space.descriptor_size

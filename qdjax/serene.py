@@ -157,7 +157,7 @@ class Serene:
 
     def __init__(self, env, config: SereneConfig):
         self.env = env
-        self.config = config = config.validate()
+        self.config = config = config.validate().with_automatic_unroll(env)
         self.ns = NoveltySearch(env, config)
         self.window = int(20 * env.controller.genome_size / config.emitter_pop + 120)
         self.bounds = (config.genome_low, config.genome_high)

@@ -10,7 +10,7 @@ import pytest
 
 import envs
 import qdjax
-from qdjax import ns, serene
+from qdjax import serene
 from qdjax.run import run_search
 
 SMALL = dict(pop_size=20, chunk_size=120, max_emitters=16, max_candidates=32, sigma=0.3)  # lambda = 40: 3 generations per chunk
@@ -142,12 +142,17 @@ def test_serene_on_curling_exploits_without_losing_exploration():
 
 
 def test_automatic_settings_follow_the_backend(point, monkeypatch):
-    """unroll=0 and parallel_emitters=0 pick the thesis' serial values on a CPU and the batched
-    ones on an accelerator; explicit values are kept."""
+    """unroll=0 and parallel_emitters=0 pick the thesis' serial values on a CPU; on an
+    accelerator, the batched emitters and the env's own unroll (1 where it declares none: Curling
+    and the point env; 4 for HardMaze). Explicit values are kept."""
+    maze, curling = envs.make_env("hardmaze"), envs.make_env("curling")
+    unrolls = lambda: [qdjax.make(a, e, budget=2000).config.unroll for a, e in [("ns", maze), ("stax", curling)]]
     cpu = qdjax.make("serene", point, budget=2000, **SMALL).config
-    assert (cpu.unroll, cpu.parallel_emitters) == (1, 1)
+    assert (cpu.unroll, cpu.parallel_emitters) == (1, 1) and unrolls() == [1, 1]
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     gpu = qdjax.make("serene", point, budget=2000, **SMALL).config
-    assert (gpu.unroll, gpu.parallel_emitters) == (ns.UNROLL_ACCELERATOR, serene.PARALLEL_EMITTERS_ACCELERATOR)
+    assert (gpu.unroll, gpu.parallel_emitters) == (1, serene.PARALLEL_EMITTERS_ACCELERATOR)
+    assert unrolls() == [4, 1]
+    assert qdjax.make("serene", maze, budget=2000, **SMALL).config.unroll == 4
     kept = qdjax.make("serene", point, budget=2000, unroll=2, parallel_emitters=3, **SMALL).config
     assert (kept.unroll, kept.parallel_emitters) == (2, 3)
