@@ -157,8 +157,9 @@ class Serene:
 
     def __init__(self, env, config: SereneConfig):
         self.env = env
-        self.config = config = config.validate().with_automatic_unroll(env)
+        # NoveltySearch validates the (Serene) config and resolves the automatic settings once.
         self.ns = NoveltySearch(env, config)
+        self.config = config = self.ns.config
         self.window = int(20 * env.controller.genome_size / config.emitter_pop + 120)
         self.bounds = (config.genome_low, config.genome_high)
         self.generations_per_chunk = math.ceil(config.chunk_size / config.offspring_size)
