@@ -40,9 +40,9 @@ class Env(Protocol):
     render_state_size: int
     #: True when an episode can end before `episode_length` (`done` must then be meaningful).
     can_terminate: bool
-    #: Optional: env steps per iteration of the rollout loop on an accelerator (`unroll=0`);
-    #: 1 when absent. Unrolling cuts launches per step but multiplies the compiled program.
-    accelerator_unroll: int
+    # Optional, so not a member here (a Protocol member is required): `accelerator_unroll: int`,
+    # env steps per rollout-loop iteration on an accelerator (`unroll=0`; 1 when absent, read by
+    # `accelerator_unroll(env)`). Unrolling cuts launches per step but multiplies the program.
 
     def reset(self) -> Any: ...
 
