@@ -20,7 +20,7 @@ demo: $(VENV)/.installed
 	$(BIN)/qdjax run ns hardmaze --budget 20000 --seeds 2 --out runs/demo --overwrite
 
 demo-stax: $(VENV)/.installed
-	$(BIN)/qdjax run stax curling --budget 10000 --set ae_epochs=5 --set env.episode_length=200 \
+	$(BIN)/qdjax run stax curling --budget 10000 --set descriptor.epochs=5 --set env.episode_length=200 \
 		--out runs/demo-stax --overwrite --compile-cache runs/.xla-cache
 
 # The learned-space tests run in their own process: their autoencoder programs would otherwise

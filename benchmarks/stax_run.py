@@ -34,7 +34,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import envs  # noqa: E402
 import qdjax  # noqa: E402
-from envs.base import evaluate  # noqa: E402
 from qdjax import io as qio  # noqa: E402
 from qdjax.cli import split_settings  # noqa: E402
 from qdjax.run import Runner, device_name, load_checkpoint, save_checkpoint, use_compile_cache  # noqa: E402
@@ -73,16 +72,18 @@ def training_excess(steps: np.ndarray) -> np.ndarray:
 def component_times(algo, state) -> dict:
     """Seconds per call of the parts of a step, on the final state of seed 0."""
     s = jax.tree.map(lambda x: x[0], state)
-    c, env, space = algo.config, algo.env, algo.ns.space
-    reencode = jax.jit(lambda s: space.reencode(s.learner.ae, algo.stored(s), jnp.bool_(True)))
-    stored = sum(int(np.asarray(m).sum()) for _, m in algo.stored(s))
-    out = {"reencode_s": timed(reencode, s, repeats=3)[1], "reencode_stored": stored}
-    for name, batch in [("generation", c.offspring_size), ("emitters", c.parallel_emitters * c.emitter_pop * c.emitter_offspring_per_parent)]:
-        genomes = jax.random.uniform(jax.random.key(batch), (batch, env.controller.genome_size), minval=c.genome_low,
-                                     maxval=c.genome_high)
-        roll = jax.jit(lambda g: evaluate(env, g, n_samples=c.ae_frames, with_render=True, unroll=c.unroll))
+    space, x = algo.descriptor.space(algo.task), algo.exploitation
+    reencode = jax.jit(lambda s: algo.map_individuals(s, lambda ind, m: space.reencode(s.descriptor.ae, ind, m, True)))
+    counted = []
+    algo.map_individuals(s, lambda ind, m: counted.append(int(np.asarray(jnp.broadcast_to(
+        m, ind.render_states.shape[:-2])).sum())) or ind)
+    out = {"reencode_s": timed(reencode, s, repeats=3)[1], "reencode_stored": sum(counted)}
+    for name, batch in [("generation", algo.offspring_size), ("emitters", x.parallel * x.per_emitter)]:
+        genomes = jax.random.uniform(jax.random.key(batch), (batch, algo.task.genome_size), minval=algo.bounds[0],
+                                     maxval=algo.bounds[1])
+        roll = jax.jit(lambda g: algo.task.evaluate(g))
         render_states = roll(genomes).render_states
-        describe = jax.jit(lambda rs: space.describe(s.learner.ae, rs))
+        describe = jax.jit(lambda rs: space.describe(s.descriptor.ae, rs))
         out[f"{name}_batch"] = batch
         out[f"{name}_rollout_s"] = timed(roll, genomes)[1]
         out[f"{name}_encode_s"] = timed(describe, render_states)[1]
@@ -129,8 +130,8 @@ def main(argv=None):
     start = time.perf_counter()
     settings, env_params = split_settings(a.algo, a.env, a.settings)
     env = envs.make_env(a.env, **env_params)
-    algo = qdjax.make(a.algo, env, a.budget, **settings)
-    if not algo.config.learned:
+    algo = qdjax.algorithms.build(a.algo, env, a.budget, settings, from_text=True)
+    if not algo.descriptor.learned:
         raise SystemExit(f"{a.algo} has no learned space; this benchmark times AE training")
     work = Path(a.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -148,7 +149,7 @@ def main(argv=None):
     segments.append(segment)
     print(f"{device_name()}  jax {jax.__version__}: {a.algo} {a.env} budget {a.budget}, "
           f"setup {segment['setup_s']:.1f} s (compile {segment['compile_s']:.1f} s), from step {len(steps)}", flush=True)
-    population = algo.config.pop_size + algo.config.offspring_size
+    population = algo.pop_size + algo.offspring_size
 
     def save():
         segment["peak_memory_mib"] = peak_memory_mib()
@@ -185,7 +186,7 @@ def main(argv=None):
 
     arr = np.asarray(steps, dtype=np.float64)
     parts = component_times(algo, state)
-    generations = int(np.asarray(state.counts.generations)[0])
+    generations = int(np.asarray(state.generation)[0])
     evaluations = int(history.final("evaluations")[0])
     exploit = evaluations - int(history.final("explore_evaluations")[0])
     loop_s = float(arr[:, 0].sum())
@@ -194,7 +195,7 @@ def main(argv=None):
     result = {
         "device": device_name(), "jax": jax.__version__, "algo": a.algo, "env": a.env, "budget": a.budget,
         "complete": bool(done()),
-        "settings": a.settings, "unroll": algo.config.unroll, "parallel_emitters": algo.config.parallel_emitters,
+        "settings": a.settings, "unroll": algo.config.unroll, "parallel_emitters": algo.exploitation.parallel,
         "calls": len(segments),
         # One uninterrupted run: the first call's setup (compilation included) and every step.
         "wall_s_one_run": first["setup_s"] + loop_s,

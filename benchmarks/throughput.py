@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
 import qdjax  # noqa: E402
 from envs.base import evaluate  # noqa: E402
-from qdjax.algorithms import parse_settings  # noqa: E402
+from qdjax import config as config_lib  # noqa: E402
 from qdjax.run import Runner, device_name  # noqa: E402
 
 
@@ -75,7 +75,7 @@ def rollout_rows(env_name: str, batches, unrolls, repeats: int):
 def generation_row(env_name: str, budget: int, steps: int, repeats: int, settings: dict):
     """Mean time of one NS generation inside a compiled chunk of `steps` generations."""
     env = envs.make_env(env_name)
-    algo = qdjax.make("ns", env, budget, **settings)
+    algo = qdjax.algorithms.build("ns", env, budget, settings, from_text=True)
     runner = Runner(algo, [0], chunk_steps=steps)
     state, _ = runner.init()
     compiled = runner._compile(state)
@@ -87,8 +87,8 @@ def generation_row(env_name: str, budget: int, steps: int, repeats: int, setting
         jax.block_until_ready(state)
         times.append((time.perf_counter() - t) / steps)
     dt = float(np.median(times))
-    lam = algo.config.offspring_size
-    return {"kind": "ns_generation", "env": env_name, "batch": lam, "archive_capacity": algo.config.archive_capacity,
+    lam = algo.offspring_size
+    return {"kind": "ns_generation", "env": env_name, "batch": lam, "archive_capacity": algo.archive_capacity,
             "unroll": algo.config.unroll, "settings": settings,
             "ms": dt * 1e3, "evals_per_s": lam / dt, "steps_per_s": lam * env.episode_length / dt}
 
@@ -96,7 +96,7 @@ def generation_row(env_name: str, budget: int, steps: int, repeats: int, setting
 def full_run_row(algo_name: str, env_name: str, budget: int, seeds: int, settings: dict):
     env = envs.make_env(env_name)
     t = time.perf_counter()
-    algo = qdjax.make(algo_name, env, budget, **settings)
+    algo = qdjax.algorithms.build(algo_name, env, budget, settings, from_text=True)
     runner = Runner(algo, list(range(seeds)))
     state, history = runner.init()
     state, history = runner.advance(state, history)
@@ -104,7 +104,7 @@ def full_run_row(algo_name: str, env_name: str, budget: int, seeds: int, setting
     wall = time.perf_counter() - t
     return {"kind": "full_run", "algo": algo_name, "env": env_name, "budget": budget, "seeds": seeds, "wall_s": wall,
             "settings": settings, "unroll": algo.config.unroll,
-            "parallel_emitters": getattr(algo.config, "parallel_emitters", None),
+            "parallel_emitters": getattr(algo.config.exploitation, "parallel", None),
             "compile_s": runner.compile_seconds, "evals_per_s": budget * seeds / wall,
             "coverage": [float(c) for c in history.final("coverage")]}
 
@@ -145,15 +145,15 @@ def main(argv=None):
     # Whole-search rows are for HardMaze when it is among them, else the first environment named.
     search_env = "hardmaze" if "hardmaze" in env_names else env_names[0]
     if a.generation_steps:
-        settings = parse_settings("ns", a.settings)
+        settings = config_lib.parse_items(a.settings)
         # One generation row per --unroll value, unless --set fixes it.
         for unroll in [settings["unroll"]] if "unroll" in settings else [int(u) for u in a.unroll.split(",")]:
             keep([report(generation_row(search_env, a.generation_budget, a.generation_steps, a.repeats,
-                                        {**settings, "unroll": unroll}))])
+                                        {**settings, "unroll": str(unroll)}))])
     if a.full_run:
         for algo_name in a.full_run_algos.split(","):
             for seeds in (int(s) for s in a.full_run_seeds.split(",")):
-                keep([report(full_run_row(algo_name, search_env, a.full_run, seeds, parse_settings(algo_name, a.settings)))])
+                keep([report(full_run_row(algo_name, search_env, a.full_run, seeds, config_lib.parse_items(a.settings)))])
     print(f"wrote {out}")
 
 

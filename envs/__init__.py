@@ -1,6 +1,8 @@
 """Environments re-written in jax.numpy, and their registry (name -> class)."""
 from __future__ import annotations
 
+import sys
+
 from envs.base import Env, Rollout, evaluate, render_frames, sample_indices
 from envs.billiard import Billiard
 from envs.collectball import CollectBall
@@ -10,6 +12,12 @@ from envs.point2d import Point2D
 from envs.redundant_arm import RedundantArm
 
 ENVIRONMENTS = {cls.name: cls for cls in (HardMaze, Curling, Billiard, RedundantArm, CollectBall, Point2D)}
+
+
+def describe(cls) -> str:
+    """One line on an environment: the first line of its module's docstring."""
+    doc = sys.modules[cls.__module__].__doc__ or cls.__name__
+    return doc.strip().splitlines()[0].rstrip(".")
 
 
 def make_env(name: str, **params) -> Env:
@@ -28,4 +36,4 @@ def make_env(name: str, **params) -> Env:
     return cls(**params)
 
 
-__all__ = ["ENVIRONMENTS", "Billiard", "CollectBall", "Curling", "Env", "HardMaze", "Point2D", "RedundantArm", "Rollout", "evaluate", "make_env", "render_frames", "sample_indices"]
+__all__ = ["ENVIRONMENTS", "describe", "Billiard", "CollectBall", "Curling", "Env", "HardMaze", "Point2D", "RedundantArm", "Rollout", "evaluate", "make_env", "render_frames", "sample_indices"]

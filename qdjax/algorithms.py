@@ -1,84 +1,102 @@
-"""The registry: every named algorithm of the thesis as a configuration of a few parts.
+"""The registry: every named algorithm of the thesis as a composition of parts.
 
-`make(name, env, budget, **overrides)` returns an object with `init(key) -> State`,
-`step(State) -> (State, Metrics)`, `metrics(State)`, `archives(State)`, `config` and `n_steps`
-(the number of steps that spends the budget exactly). Names are the thesis names in lower case
-with `_` for `-`.
+Each entry reads as the thesis' definition of the method — a descriptor space, an exploration
+selection, an archive policy, an exploitation and a scheduler (plus the variation and the
+generation's sizes, which default to the authors' NS: M = 100, m = 2, k = 15, sigma = 0.05).
+`make(name, task, budget, **overrides)` returns a `qdjax.search.Search`: `init(key) -> state`,
+`step(state) -> (state, metrics)`, `ask`/`tell`, `metrics`, `archives`, `n_steps`. Names are the
+thesis names in lower case with `_` for `-`; `qdjax show NAME` prints a composition.
 """
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable
+from typing import Any
 
-from qdjax.config import parse_overrides
-from qdjax.me import MAPElites, MEConfig
-from qdjax.ns import NoveltySearch, NSConfig
-from qdjax.serene import Serene, SereneConfig
+from qdjax import config as config_lib
+from qdjax.archive import Best, Grid, Random
+from qdjax.cma import CMAEmitters
+from qdjax.descriptors import GenomeDescriptor, GroundTruth, Learned, MultiPoint, RandomDescriptor
+from qdjax.elitist import ElitistEmitters
+from qdjax.genome import Gaussian, Resample
+from qdjax.scheduler import Alternating, EveryGeneration, ExploitOnly
+from qdjax.search import Search, SearchConfig, Sizes
+from qdjax.selection import NSGA2, Alternate, FromArchive, Novelty, Offspring, Surprise
 
+NS = SearchConfig(descriptor=GroundTruth(), selection=Novelty(), archive=Random(per_generation=5),
+                  scheduler=EveryGeneration())
 
-# TAXONS (ICRA 2020): the autoencoder with BatchNorm on the final frame, trained every 30
-# generations for 5 epochs; the 5 best by the generation's criterion are archived; mutation of
-# each gene with p = 0.2 in each genome with p = 0.9.
-TAXONS = dict(descriptor="learned", ae_kind="taxons", ae_frames=1, ae_schedule="every", ae_interval=30,
-              ae_epochs=5, selection="alternate", novelty_warmup=30, archive_policy="best", gene_prob=0.2,
-              agent_prob=0.9)
+# TAXONS (ICRA 2020): NS in the code of an autoencoder with BatchNorm of the final frame,
+# trained every 30 generations for 5 epochs on the last 30 generations' frames and the archive;
+# novelty or surprise each generation (novelty only for 30); the 5 best archived; each gene
+# mutated with p = 0.2 in each genome mutated with p = 0.9.
+TAXONS = dataclasses.replace(
+    NS, descriptor=Learned(autoencoder="taxons", frames=1, schedule="every", interval=30, unit="generation", epochs=5,
+                           data=("recent", "archive")),
+    selection=Alternate(warmup=30), archive=Best(per_generation=5),
+    variation=Gaussian(sigma=0.05, gene_prob=0.2, agent_prob=0.9))
+
+SERENE = dataclasses.replace(NS, exploitation=ElitistEmitters(), scheduler=Alternating(chunk_size=1000))
 
 # STAX: SERENE exploring in the STAX autoencoder's codes of 5 frames, NSGA-II on (novelty,
-# surprise), trained after exploration chunks 1, 3, 6, 10, ... for at most 100 epochs with an
-# 80/20 validation split and early stopping.
-STAX = dict(descriptor="learned", ae_kind="stax", ae_frames=5, ae_schedule="growing", ae_epochs=100,
-            ae_validation=0.2, selection="nsga_surprise")
-STAX_ALT = {**STAX, "selection": "alternate"}
+# surprise); trained after exploration chunks 1, 3, 6, 10, ... for at most 100 epochs with an
+# 80/20 validation split and early stopping, on the archives, the population and the offspring.
+STAX_SPACE = Learned(autoencoder="stax", frames=5, schedule="growing", unit="chunk", epochs=100, validation=0.2,
+                     data=("archive", "reward_archive", "population", "offspring"))
+STAX = dataclasses.replace(SERENE, descriptor=STAX_SPACE, selection=NSGA2(objectives=("novelty", "surprise")))
+STAX_ALT = dataclasses.replace(STAX, selection=Alternate(warmup=30))
+SINGLE = dataclasses.replace(STAX_SPACE, frames=1)
 
 
 @dataclasses.dataclass(frozen=True)
 class Entry:
     name: str
+    thesis_name: str
     summary: str
-    family: Callable[..., Any]  # (env, config) -> algorithm
-    config_cls: type
-    preset: dict[str, Any] = dataclasses.field(default_factory=dict)
+    config: SearchConfig
 
 
-REGISTRY: dict[str, Entry] = {
-    e.name: e
-    for e in [
-        Entry("ns", "Novelty Search on the ground-truth descriptor (final position)", NoveltySearch, NSConfig),
-        Entry("ns_multi", "NS on 5 ground-truth points along the trajectory", NoveltySearch, NSConfig,
-              {"descriptor": "multi_point"}),
-        Entry("pns", "NS with the genome as descriptor", NoveltySearch, NSConfig, {"descriptor": "genome"}),
-        Entry("rns", "NS with a random 10-D descriptor per genome", NoveltySearch, NSConfig, {"descriptor": "random"}),
-        Entry("rs", "Random search: a fresh random population each generation, random archive",
-              NoveltySearch, NSConfig, {"search": "random"}),
-        Entry("serene", "SERENE: NS exploration + elitist emitters on the rewards found, alternating chunks",
-              Serene, SereneConfig),
-        Entry("me", "MAP-Elites on a 50x50 grid of the ground-truth descriptor", MAPElites, MEConfig),
-        Entry("cma_me", "CMA-ME: MAP-Elites with CMA-ES optimizing emitters (evosax), all emitters in lockstep",
-              MAPElites, MEConfig, {"emitter": "cma"}),
-        Entry("moo_nr", "MOO-NR: NSGA-II on (novelty, reward)", NoveltySearch, NSConfig, {"selection": "nsga_reward"}),
-        Entry("taxons", "TAXONS: NS in an autoencoder's code of the final frame, novelty or surprise each generation",
-              NoveltySearch, NSConfig, TAXONS),
-        Entry("taxo_n", "TAXO-N: TAXONS selecting on novelty only", NoveltySearch, NSConfig,
-              {**TAXONS, "selection": "novelty"}),
-        Entry("taxo_s", "TAXO-S: TAXONS selecting on surprise only", NoveltySearch, NSConfig,
-              {**TAXONS, "selection": "surprise"}),
-        Entry("nt", "NT: TAXONS' novelty with an untrained, random autoencoder", NoveltySearch, NSConfig,
-              {**TAXONS, "selection": "novelty", "ae_train": False}),
-        Entry("stax", "STAX (= STAX_multi): SERENE exploring in a learned space of 5 frames, NSGA-II on (novelty, surprise)",
-              Serene, SereneConfig, STAX),
-        Entry("stax_single", "STAX_single: STAX with the final frame only", Serene, SereneConfig, {**STAX, "ae_frames": 1}),
-        Entry("stax_alt_multi", "STAX-ALT_multi: STAX with TAXONS' novelty/surprise alternation instead of NSGA-II",
-              Serene, SereneConfig, STAX_ALT),
-        Entry("stax_alt_single", "STAX-ALT_single: STAX-ALT with the final frame only", Serene, SereneConfig,
-              {**STAX_ALT, "ae_frames": 1}),
-        Entry("stax_nt", "STAX-NT: STAX with an untrained, random autoencoder", Serene, SereneConfig,
-              {**STAX, "ae_train": False}),
-        Entry("stax_nt_reset", "STAX-NT_reset: STAX re-randomising its untrained autoencoder at each training time",
-              Serene, SereneConfig, {**STAX, "ae_train": False, "ae_reset": True}),
-        Entry("stax_reset", "STAX_reset: STAX re-initialising its autoencoder before each training", Serene,
-              SereneConfig, {**STAX, "ae_reset": True}),
-    ]
-}
+def _e(name: str, thesis: str, summary: str, config: SearchConfig) -> Entry:
+    return Entry(name, thesis, summary, config)
+
+
+REGISTRY: dict[str, Entry] = {e.name: e for e in [
+    _e("ns", "NS", "Novelty Search on the ground-truth descriptor (final position)", NS),
+    _e("ns_multi", "NS_multi", "NS on 5 ground-truth points along the trajectory",
+       dataclasses.replace(NS, descriptor=MultiPoint(points=5))),
+    _e("pns", "PNS", "NS with the genome as descriptor", dataclasses.replace(NS, descriptor=GenomeDescriptor())),
+    _e("rns", "RNS", "NS with a random 10-D descriptor per genome",
+       dataclasses.replace(NS, descriptor=RandomDescriptor(dim=10))),
+    _e("rs", "RS / RND", "random search: a fresh random population each generation, random archive",
+       dataclasses.replace(NS, selection=Offspring(), variation=Resample(),
+                           generation=Sizes(population=100, offspring_per_parent=1))),
+    _e("me", "ME", "MAP-Elites: parents uniform from a 50x50 grid of the ground-truth descriptor, batch 100",
+       dataclasses.replace(NS, selection=FromArchive(), archive=Grid(),
+                           generation=Sizes(population=100, offspring_per_parent=1))),
+    _e("cma_me", "CMA-ME", "MAP-Elites with CMA-ES optimizing emitters (evosax), all emitters in lockstep",
+       dataclasses.replace(NS, archive=Grid(initial=False), exploitation=CMAEmitters(), scheduler=ExploitOnly())),
+    _e("moo_nr", "MOO-NR", "NSGA-II on (novelty, reward)",
+       dataclasses.replace(NS, selection=NSGA2(objectives=("novelty", "reward")))),
+    _e("taxons", "TAXONS", "NS in an autoencoder's code of the final frame, novelty or surprise each generation",
+       TAXONS),
+    _e("taxo_n", "TAXO-N", "TAXONS selecting on novelty only", dataclasses.replace(TAXONS, selection=Novelty())),
+    _e("taxo_s", "TAXO-S", "TAXONS selecting on surprise only", dataclasses.replace(TAXONS, selection=Surprise())),
+    _e("nt", "NT", "TAXONS' novelty with an untrained, random autoencoder",
+       dataclasses.replace(TAXONS, selection=Novelty(), descriptor=dataclasses.replace(TAXONS.descriptor, train=False))),
+    _e("serene", "SERENE", "NS exploration + elitist emitters on the rewards found, alternating chunks", SERENE),
+    _e("stax", "STAX (= STAX_multi)", "SERENE exploring in a learned space of 5 frames, NSGA-II on (novelty, surprise)",
+       STAX),
+    _e("stax_single", "STAX_single", "STAX with the final frame only", dataclasses.replace(STAX, descriptor=SINGLE)),
+    _e("stax_alt_multi", "STAX-ALT_multi", "STAX with TAXONS' novelty/surprise alternation instead of NSGA-II",
+       STAX_ALT),
+    _e("stax_alt_single", "STAX-ALT_single", "STAX-ALT with the final frame only",
+       dataclasses.replace(STAX_ALT, descriptor=SINGLE)),
+    _e("stax_nt", "STAX-NT", "STAX with an untrained, random autoencoder",
+       dataclasses.replace(STAX, descriptor=dataclasses.replace(STAX_SPACE, train=False))),
+    _e("stax_nt_reset", "STAX-NT_reset", "STAX re-randomising its untrained autoencoder at each training time",
+       dataclasses.replace(STAX, descriptor=dataclasses.replace(STAX_SPACE, train=False, reset=True))),
+    _e("stax_reset", "STAX_reset", "STAX re-initialising its autoencoder before each training",
+       dataclasses.replace(STAX, descriptor=dataclasses.replace(STAX_SPACE, reset=True))),
+]}
 ALIASES = {"rnd": "rs"}
 
 
@@ -90,32 +108,30 @@ def resolve(name: str) -> Entry:
     return REGISTRY[key]
 
 
-def build_config(name: str, budget: int, overrides: dict[str, Any] | None = None):
-    """The validated configuration of a named algorithm (raises ValueError before any tracing)."""
-    entry = resolve(name)
-    overrides = dict(overrides or {})
-    fields = {f.name for f in dataclasses.fields(entry.config_cls)}
-    for key in overrides:
-        if key not in fields or key == "budget":
-            raise ValueError(f"unknown setting {key!r} for {entry.name}; valid: {', '.join(sorted(fields - {'budget'}))}")
-    return entry.config_cls(budget=budget, **{**entry.preset, **overrides}).validate()
+def configure(name: str, settings: dict[str, Any] | None = None, from_text: bool = False) -> SearchConfig:
+    """The composition of a named algorithm with dotted settings applied (not yet validated)."""
+    return config_lib.apply_settings(resolve(name).config, settings or {}, from_text=from_text)
 
 
-def parse_settings(name: str, items) -> dict[str, Any]:
-    """Typed overrides for a named algorithm from ['key=value', ...]."""
-    return parse_overrides(resolve(name).config_cls, items)
+def build(name: str, task, budget: int, settings: dict[str, Any] | None = None, from_text: bool = False) -> Search:
+    """A named algorithm with dotted settings ({'generation.population': 20}, the command
+    line's form; text values when `from_text`), validated as a whole."""
+    return Search(configure(name, settings, from_text), task, budget, name=resolve(name).name)
 
 
-def make(name: str, env, budget: int, **overrides):
-    entry = resolve(name)
-    return entry.family(env, build_config(name, budget, overrides))
+def make(name: str, task, budget: int, **overrides) -> Search:
+    """A named algorithm on a task (or environment) and budget. Overrides per part: a part
+    value (`selection=NSGA2(...)`), a kind name (`scheduler="ucb"`), a dict of its settings
+    (`generation={"population": 20}`, with an optional "kind"), or a top-level setting
+    (`unroll=4`)."""
+    return build(name, task, budget, config_lib.flatten_overrides(overrides, resolve(name).config))
 
 
-def functions(name: str, env, budget: int, **overrides):
+def functions(name: str, task, budget: int, **overrides):
     """The pure pair `(init, step)` of a named algorithm: `init(key) -> State` and
     `step(State) -> (State, Metrics)`; `jax.jit(step)` runs one step (a generation, or a SERENE /
     STAX chunk with its training) and `jax.vmap` of either runs many seeds in one call."""
-    algo = make(name, env, budget, **overrides)
+    algo = make(name, task, budget, **overrides)
     return algo.init, algo.step
 
 

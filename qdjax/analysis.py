@@ -15,12 +15,6 @@ import numpy as np
 from qdjax import autoencoder as ae_lib
 
 
-def learned_space(algo):
-    """The `LearnedSpace` of an algorithm (TAXONS family, STAX family), or None."""
-    space = getattr(algo, "space", None)
-    return space if space is not None else getattr(getattr(algo, "ns", None), "space", None)
-
-
 def pairwise_distances(x: np.ndarray) -> np.ndarray:
     """The upper-triangle Euclidean distances of the rows of x, in float64."""
     x = np.asarray(x, np.float64)

@@ -1,17 +1,32 @@
-"""A fixed-capacity, unstructured archive: padded arrays, a count, and an overflow counter.
+"""Archives: the fixed-capacity container, and the archive policies of the novelty archive.
 
-Entries are any pytree with a leading capacity axis (genomes, descriptors, ...). Adding a batch
-with a mask appends the masked-in items in order. Capacity is sized from the budget, so overflow
-should not happen; if it does, the policy is: items beyond capacity are dropped (the archive
-keeps its oldest entries) and counted in `dropped`, never written over existing entries.
+`Archive` is unstructured: padded arrays with a leading capacity axis (any pytree, usually
+`Individuals`), a count, and an overflow counter. Adding a batch with a mask appends the
+masked-in items in order. Capacity is sized from the budget, so overflow should not happen; if
+it does, the policy is: items beyond capacity are dropped (the archive keeps its oldest entries)
+and counted in `dropped`, never written over existing entries (`add_keep_best` instead keeps the
+best scores, the reward archive's policy).
+
+The archive policy parts decide what a generation stores:
+random  N_Q = `per_generation` offspring drawn uniformly (NS, SERENE, STAX: the authors' code)
+best    the N_Q best offspring by the selection's criterion (TAXONS, ICRA 2020)
+grid    MAP-Elites' 50x50 grid over the ground-truth descriptor: every offspring goes to its
+        cell if the cell is empty or its reward is >= the elite's (`qdjax.grid`)
 """
 from __future__ import annotations
 
-from typing import Any
+import dataclasses
+from typing import Any, ClassVar
 
 import flax.struct
 import jax
 import jax.numpy as jnp
+
+from qdjax import grid
+from qdjax.config import Part, check_int, setting
+from qdjax.individuals import take
+from qdjax.metrics import Field
+from qdjax.selection import top_indices
 
 
 @flax.struct.dataclass
@@ -66,3 +81,150 @@ def add_keep_best(archive: Archive, items, mask, score) -> Archive:
                        dropped=archive.dropped + archive.count + n_new - archive.capacity)
 
     return jax.lax.cond(fits, lambda _: add(archive, items, mask), keep_best, None)
+
+
+class ArchivePolicy(Part):
+    """What a generation stores in the novelty archive, and how the archive is read. Methods
+    that store take the task, whose descriptor bounds the grid needs."""
+
+    KINDS = {}
+    name: ClassVar[str] = "archive"  # the name its archive is saved under
+    needs_criterion: ClassVar[bool] = False
+    per_generation: ClassVar[int] = 0
+
+    def init(self, example, capacity: int, task):
+        return empty_archive(example, capacity)
+
+    def capacity(self, generations: int, additions: int) -> int:
+        """Entries needed for `generations` generations and `additions` other entries."""
+        return generations * self.per_generation + additions
+
+    def rows(self, capacity: int, task) -> int:
+        """Rows of the archive as allocated (its part of the novelty reference set)."""
+        return capacity
+
+    def add_initial(self, task, state, population):
+        """The initial population's effect on the archive (none: only offspring are archived)."""
+        return state
+
+    def update(self, task, key, state, offspring, valid, criterion):
+        """The archive after a generation's offspring (criterion: their selection scores)."""
+        raise NotImplementedError
+
+    def insert(self, task, state, items, mask):
+        """Store entries from elsewhere (emitters); returns the archive and which were stored."""
+        new = add(state, items, mask)
+        return new, mask & (state.count + jnp.cumsum(mask) <= state.capacity)
+
+    def stored(self, state):
+        """(Individuals, mask) of the whole archive: what is stored where."""
+        return state.data, state.mask
+
+    def reference(self, state):
+        """(descriptors, mask) of the stored entries: part of the novelty reference set."""
+        data, mask = self.stored(state)
+        return data.descriptor, mask
+
+    def sample(self, key, state, n: int):
+        """n stored genomes drawn uniformly (with replacement)."""
+        mask = state.mask
+        idx = jax.random.choice(key, mask.shape[0], (n,), p=mask / jnp.maximum(mask.sum(), 1))
+        return state.data.genome[idx]
+
+    def map_individuals(self, state, fn):
+        return state.replace(data=fn(*self.stored(state)))
+
+    def saved(self, state) -> Archive:
+        """The archive as written to `<name>_seed<i>.npz`."""
+        return state
+
+    def fields(self) -> tuple[Field, ...]:
+        return (Field("archive_size", "entries in the novelty archive"),
+                Field("archive_coverage", "% of the grid reached by the archive's final points (TAXONS' coverage)"))
+
+    def metrics(self, task, state) -> dict[str, jax.Array]:
+        cells = grid.mark(grid.empty_grid(state.data.point.shape[-1]), state.data.point, state.mask,
+                          task.descriptor_low, task.descriptor_high)
+        return dict(archive_size=state.count, archive_coverage=grid.coverage(cells))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Picks(ArchivePolicy):
+    """N_Q offspring archived per generation, the highest of `scores`."""
+
+    per_generation: int = setting(5, "N_Q, offspring archived per generation")
+
+    def validate(self, name: str) -> None:
+        check_int(f"{name}.per_generation", self.per_generation, 1)
+
+    def scores(self, key, valid, criterion):
+        raise NotImplementedError
+
+    def update(self, task, key, state, offspring, valid, criterion):
+        picks, ok = top_indices(self.scores(key, valid, criterion), valid, self.per_generation)
+        return add(state, take(offspring, picks), ok)
+
+
+@dataclasses.dataclass(frozen=True)
+class Random(_Picks):
+    kind = "random"
+    summary = "N_Q offspring drawn uniformly per generation (the authors' NS, SERENE, STAX)"
+
+    def scores(self, key, valid, criterion):
+        return jax.random.uniform(key, valid.shape)
+
+
+@dataclasses.dataclass(frozen=True)
+class Best(_Picks):
+    kind = "best"
+    summary = "the N_Q offspring of highest selection criterion per generation (TAXONS, ICRA 2020)"
+    needs_criterion = True
+
+    def scores(self, key, valid, criterion):
+        return criterion
+
+
+@dataclasses.dataclass(frozen=True)
+class Grid(ArchivePolicy):
+    kind = "grid"
+    summary = "MAP-Elites' grid over the ground-truth descriptor: one elite per cell, replaced if reward >="
+    name = "grid"
+    initial: bool = setting(True, "store the initial population too (CMA-ME's only seed its emitters)")
+
+    def init(self, example, capacity: int, task):
+        return grid.empty_grid_archive(example, len(task.descriptor_low))
+
+    def capacity(self, generations: int, additions: int) -> int:
+        return 0  # the grid's cells, whatever the budget
+
+    def rows(self, capacity: int, task) -> int:
+        return grid.BINS ** len(task.descriptor_low)
+
+    def insert(self, task, state, items, mask):
+        return grid.insert(state, items, items.point, lambda d: d.reward, mask, task.descriptor_low,
+                           task.descriptor_high)
+
+    def add_initial(self, task, state, population):
+        if not self.initial:
+            return state
+        return self.insert(task, state, population, jnp.ones(population.reward.shape, bool))[0]
+
+    def update(self, task, key, state, offspring, valid, criterion):
+        return self.insert(task, state, offspring, valid)[0]
+
+    def stored(self, state):
+        return state.data, state.filled
+
+    def sample(self, key, state, n: int):
+        filled = state.filled
+        cells = jax.random.choice(key, filled.shape[0], (n,), p=filled / jnp.maximum(filled.sum(), 1))
+        return state.data.genome[cells]
+
+    def saved(self, state) -> Archive:
+        return grid.compact(state) if state.filled.ndim == 1 else jax.vmap(grid.compact)(state)
+
+    def fields(self) -> tuple[Field, ...]:
+        return (Field("archive_size", "filled cells of the grid"),)
+
+    def metrics(self, task, state) -> dict[str, jax.Array]:
+        return dict(archive_size=state.count)

@@ -1,5 +1,10 @@
-"""Command line: `qdjax run ALGO ENV --budget N --seeds S --out DIR [--set key=value ...]` and
-`qdjax list`. Settings prefixed `env.` go to the environment (e.g. --set env.episode_length=500).
+"""Command line: `qdjax list`, `qdjax show ALGO` and
+`qdjax run ALGO ENV --budget N --seeds S --out DIR [--set KEY=VALUE ...]`.
+
+`--set` reaches every setting of an algorithm's parts (`--set selection.warmup=10`), swaps a
+part for another kind (`--set scheduler=ucb`), or sets the environment's parameters with an
+`env.` prefix (`--set env.episode_length=500`); everything is checked before anything is
+written or compiled.
 """
 from __future__ import annotations
 
@@ -8,12 +13,15 @@ import sys
 
 import envs
 from qdjax import algorithms
+from qdjax import config as config_lib
 
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qdjax", description="Quality-diversity search for sparse rewards, in JAX.")
     sub = p.add_subparsers(dest="command", required=True)
     sub.add_parser("list", help="list algorithms and environments")
+    show = sub.add_parser("show", help="print an algorithm's composition and every setting with its default")
+    show.add_argument("algo", help="algorithm name (see `qdjax list`)")
     r = sub.add_parser("run", help="run an algorithm on an environment for several seeds")
     r.add_argument("algo", help="algorithm name (see `qdjax list`)")
     r.add_argument("env", help="environment name (see `qdjax list`)")
@@ -37,24 +45,32 @@ def _parser() -> argparse.ArgumentParser:
 def _list() -> None:
     print("algorithms:")
     for name in algorithms.names():
-        print(f"  {name:<10} {algorithms.REGISTRY[name].summary}")
+        e = algorithms.REGISTRY[name]
+        print(f"  {name:<16} {e.thesis_name + ':':<21} {e.summary}")
     for alias, target in algorithms.ALIASES.items():
-        print(f"  {alias:<10} alias of {target}")
+        print(f"  {alias:<16} {'':<21} alias of {target}")
     print("environments:")
     for name, cls in sorted(envs.ENVIRONMENTS.items()):
-        doc = (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else ""
-        print(f"  {name:<10} {doc}")
+        print(f"  {name:<16} {envs.describe(cls)}")
+
+
+def _show(name: str) -> None:
+    entry = algorithms.resolve(name)
+    print(f"{entry.name} ({entry.thesis_name}): {entry.summary}")
+    for line in config_lib.describe(entry.config, prefix="  "):
+        print(line)
 
 
 def split_settings(algo: str, env_name: str, items: list[str]):
-    env_items = [i[len("env."):] for i in items if i.startswith("env.")]
-    algo_items = [i for i in items if not i.startswith("env.")]
+    """({dotted algorithm setting: text}, {env parameter: value}) from --set items, checked."""
+    pairs = config_lib.parse_items(items)
+    env_items = {k[len("env."):]: v for k, v in pairs.items() if k.startswith("env.")}
+    algo_items = {k: v for k, v in pairs.items() if not k.startswith("env.")}
     if env_name not in envs.ENVIRONMENTS:
         raise ValueError(f"unknown environment {env_name!r}; valid: {', '.join(sorted(envs.ENVIRONMENTS))}")
-    from qdjax.config import parse_overrides
-
-    env_params = parse_overrides(envs.ENVIRONMENTS[env_name], env_items, prefix="env.")
-    return algorithms.parse_settings(algo, algo_items), env_params
+    env_params = config_lib.typed_fields(envs.ENVIRONMENTS[env_name], env_items, prefix="env.")
+    algorithms.configure(algo, algo_items, from_text=True)  # names and types, before anything runs
+    return algo_items, env_params
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,6 +79,9 @@ def main(argv: list[str] | None = None) -> int:
         _list()
         return 0
     try:
+        if args.command == "show":
+            _show(args.algo)
+            return 0
         algorithms.resolve(args.algo)
         settings, env_params = split_settings(args.algo, args.env, args.settings)
         if args.seeds < 1:
@@ -77,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         summary = run_to_dir(
             args.algo, args.env, args.budget, range(args.first_seed, args.first_seed + args.seeds), args.out,
             settings=settings, env_params=env_params, overwrite=args.overwrite, resume=args.resume,
-            progress=not args.no_progress, chunk_steps=args.chunk, plots=not args.no_plots,
+            progress=not args.no_progress, chunk_steps=args.chunk, plots=not args.no_plots, from_text=True,
         )
     except ValueError as e:
         print(f"qdjax: error: {e}", file=sys.stderr)

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 from qdjax import archive as archive_lib
 from qdjax import novelty as novelty_lib
-from qdjax.population import Individuals, take
+from qdjax.individuals import Individuals, flatten, take
 
 
 @flax.struct.dataclass
@@ -258,12 +258,6 @@ def promote(e: EmitterSet, new: EmitterSet, mask) -> tuple[EmitterSet, Any]:
     return out, valid.sum(dtype=jnp.int32) - out.active.sum(dtype=jnp.int32)
 
 
-def add_to_archive(arch: archive_lib.Archive, items: Individuals, mask) -> archive_lib.Archive:
-    """Flatten a (..., ) batch of Individuals and add the masked ones to a plain archive."""
-    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[mask.ndim:]), items)
-    return archive_lib.add(arch, flat, mask.reshape(-1))
-
-
 def add_to_reward_archive(arch: archive_lib.Archive, items: Individuals, mask) -> archive_lib.Archive:
-    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[mask.ndim:]), items)
-    return archive_lib.add_keep_best(arch, flat, mask.reshape(-1), lambda d: d.reward)
+    """Add the masked entries of a (..., ) batch of Individuals, keeping the best rewards when full."""
+    return archive_lib.add_keep_best(arch, flatten(items, mask.ndim), mask.reshape(-1), lambda d: d.reward)

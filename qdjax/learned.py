@@ -3,7 +3,10 @@
 A rollout records the render states of K frames (the final one for TAXONS; K = 5 at
 `ceil(linspace(0, T-1, 6)[1:])` for STAX); frames are rendered from them on demand, so stored
 genomes cost a few numbers each. The descriptor is the code of the last frame, or the K codes
-concatenated; the surprise is the reconstruction error, summed over the frames.
+concatenated; the surprise is the reconstruction error, summed over the frames. This module owns
+the encoding (`LearnedSpace`), the learner's state (the autoencoder, its training schedule and,
+for TAXONS, a ring buffer of recent frames) and one training time (`update`); the
+`descriptors.Learned` part decides when it runs and on what.
 
 Schedule-driven work (training, and re-encoding everything stored afterwards) runs inside loops
 whose trip count is zero when it is not due. The schedule is the same for every seed, so under
@@ -13,14 +16,15 @@ predicate would run both branches at every step.
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import flax.struct
 import jax
 import jax.numpy as jnp
 
-from envs.base import render_frames
 from qdjax import autoencoder as ae_lib
 from qdjax.config import per_backend
+
 
 def frame_chunk() -> int:
     """Frames encoded together: small on a CPU (memory), large on an accelerator (parallelism)."""
@@ -29,7 +33,7 @@ def frame_chunk() -> int:
 
 @dataclasses.dataclass(frozen=True)
 class LearnedSpace:
-    env: object
+    task: Any  # renders frames: task.render(render_state) -> (64, 64, 3)
     kind: str  # autoencoder: "taxons" or "stax"
     n_frames: int  # frames recorded per rollout (1: the final frame, TAXONS and STAX_single)
 
@@ -38,7 +42,10 @@ class LearnedSpace:
         return ae_lib.CODE_SIZE * self.n_frames
 
     def render(self, render_states):
-        return render_frames(self.env, render_states)
+        """Frames (..., 64, 64, 3) for render states (..., R)."""
+        flat = render_states.reshape((-1, render_states.shape[-1]))
+        frames = jax.vmap(self.task.render)(flat)
+        return frames.reshape(render_states.shape[:-1] + frames.shape[1:])
 
     def describe(self, ae: ae_lib.AEState, render_states):
         """Descriptors (..., d) and surprise (...) from render states (..., K, R)."""
@@ -75,18 +82,15 @@ class LearnedSpace:
 
         return jax.lax.fori_loop(0, (count + chunk - 1) // chunk, body, (desc, surprise))
 
-    def reencode(self, ae: ae_lib.AEState, items, active):
-        """[(Individuals, mask)] -> [Individuals] with the descriptor and surprise of the
-        masked-in entries recomputed by `ae` when `active` (otherwise unchanged)."""
-        out = []
-        for ind, mask in items:
-            lead = ind.render_states.shape[:-2]
-            flat = ind.render_states.reshape((-1,) + ind.render_states.shape[-2:])
-            m = jnp.broadcast_to(mask, lead).reshape(-1) & active
-            d, s = self._describe_masked(ae, flat, m)
-            out.append(ind.replace(descriptor=jnp.where(m.reshape(lead + (1,)), d.reshape(lead + (-1,)), ind.descriptor),
-                                   surprise=jnp.where(m.reshape(lead), s.reshape(lead), ind.surprise)))
-        return out
+    def reencode(self, ae: ae_lib.AEState, ind, mask, active):
+        """Individuals (any leading shape) with the descriptor and surprise of the masked-in
+        entries recomputed by `ae` when `active` (otherwise unchanged)."""
+        lead = ind.render_states.shape[:-2]
+        flat = ind.render_states.reshape((-1,) + ind.render_states.shape[-2:])
+        m = jnp.broadcast_to(mask, lead).reshape(-1) & active
+        d, s = self._describe_masked(ae, flat, m)
+        return ind.replace(descriptor=jnp.where(m.reshape(lead + (1,)), d.reshape(lead + (-1,)), ind.descriptor),
+                           surprise=jnp.where(m.reshape(lead), s.reshape(lead), ind.surprise))
 
     def train(self, ae: ae_lib.AEState, key, render_states, mask, cfg: ae_lib.TrainConfig, active):
         """Train on the frames of the masked render states (N, K, R) if `active`."""
@@ -108,7 +112,7 @@ class AEStatus:
 @flax.struct.dataclass
 class Learner:
     """The autoencoder with its schedule and, for TAXONS, the render states of the offspring of
-    the last `ae_interval` generations (a ring buffer)."""
+    the last generations (a ring buffer; empty when the training set does not use them)."""
 
     ae: ae_lib.AEState
     status: AEStatus
@@ -136,27 +140,26 @@ def remember(learner: Learner, render_states, valid) -> Learner:
                            frames_mask=learner.frames_mask.at[idx].set(valid), cursor=(learner.cursor + b) % cap)
 
 
-def update(space: LearnedSpace, cfg, learner: Learner, key, render_states, mask, stored):
-    """Advance the training schedule by one step (a generation or an exploration chunk). When
-    due: re-initialise the AE for the _reset variants, train it (unless untrained, NT) on the
-    masked render states (N, K, R), and re-encode `stored`, a list of (Individuals, mask).
-    Returns the learner and the list of re-encoded Individuals."""
+def update(space: LearnedSpace, part, learner: Learner, key, render_states, mask):
+    """Advance the training schedule by one unit (a generation or an exploration chunk). When
+    due: re-initialise the AE for the _reset variants and train it (unless untrained, NT) on the
+    masked render states (N, K, R). `part` is the `descriptors.Learned` settings. Returns the
+    learner and whether its autoencoder changed (then everything stored must be re-encoded)."""
     st = learner.status
     since = st.since + 1
-    due = since >= (cfg.ae_interval if cfg.ae_schedule == "every" else st.interval)
+    due = since >= (part.interval if part.schedule == "every" else st.interval)
     k_reset, k_train = jax.random.split(key)
     ae = learner.ae
-    if cfg.ae_reset:
+    if part.reset:
         fresh = ae_lib.init_ae(space.kind, k_reset)
         ae = jax.tree.map(lambda a, b: jnp.where(due, a, b), fresh, ae)
     epochs, loss, val = st.epochs, st.loss, st.validation
-    if cfg.ae_train:
-        train_cfg = ae_lib.TrainConfig(max_epochs=cfg.ae_epochs, validation_fraction=cfg.ae_validation)
+    if part.train:
+        train_cfg = ae_lib.TrainConfig(max_epochs=part.epochs, validation_fraction=part.validation)
         ae, n_epochs, new_loss, new_val = space.train(ae, k_train, render_states, mask, train_cfg, due)
         epochs, loss, val = (jnp.where(due, n_epochs, epochs), jnp.where(due, new_loss, loss),
                              jnp.where(due, new_val, val))
-    changed = due & (cfg.ae_train or cfg.ae_reset)
-    stored = space.reencode(ae, stored, changed)
+    changed = due & (part.train or part.reset)
     status = AEStatus(since=jnp.where(due, 0, since), interval=st.interval + due.astype(jnp.int32),
                       trainings=st.trainings + due.astype(jnp.int32), epochs=epochs, loss=loss, validation=val)
-    return learner.replace(ae=ae, status=status), stored
+    return learner.replace(ae=ae, status=status), changed

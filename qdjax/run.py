@@ -22,8 +22,9 @@ import numpy as np
 import envs
 from qdjax import algorithms
 from qdjax import analysis
+from qdjax import config as config_lib
 from qdjax import io as qio
-from qdjax.progress import ProgressBar
+from qdjax.progressbar import ProgressBar
 
 CHECKPOINT = "checkpoint.npz"
 
@@ -61,11 +62,11 @@ class History:
 
     @classmethod
     def from_metrics(cls, metrics) -> "History":
-        return cls({k: np.asarray(v)[:, None] for k, v in dataclasses.asdict(metrics).items()})
+        return cls({k: np.asarray(v)[:, None] for k, v in metrics.items()})
 
     def extend(self, metrics, n: int) -> "History":
         """A new History with the first n steps of `metrics` (S, chunk, ...) appended."""
-        new = {k: np.concatenate([self.arrays[k], np.asarray(v)[:, :n]], axis=1) for k, v in dataclasses.asdict(metrics).items()}
+        new = {k: np.concatenate([self.arrays[k], np.asarray(v)[:, :n]], axis=1) for k, v in metrics.items()}
         return History(new)
 
     @property
@@ -135,7 +136,7 @@ class Runner:
         """Run the remaining steps; `on_chunk(state, history)` is called after each chunk."""
         compiled = self._compile(state)
         self.latest = (state, history)
-        budget = self.algo.config.budget
+        budget = self.algo.budget
         while history.steps < self.algo.n_steps and history.final("evaluations").min() < budget:
             n = min(self.chunk_steps, self.algo.n_steps - history.steps)
             new_state, metrics = compiled(state, jnp.int32(n))
@@ -154,7 +155,7 @@ def run_search(algo, seeds: Sequence[int], chunk_steps: int | None = None, progr
     """Run `algo` to its budget for every seed; returns (final states, History, Runner)."""
     runner = Runner(algo, seeds, chunk_steps)
     state, history = runner.init()
-    bar = ProgressBar(algo.config.budget, f"{len(runner.seeds)} seed(s)", enabled=progress)
+    bar = ProgressBar(algo.budget, f"{len(runner.seeds)} seed(s)", enabled=progress)
     state, history = runner.advance(state, history, bar)
     bar.close()
     return state, history, runner
@@ -185,21 +186,23 @@ def run_to_dir(
     chunk_steps: int | None = None,
     checkpoint_seconds: float = 60.0,
     plots: bool = True,
+    from_text: bool = False,
 ) -> dict[str, Any]:
-    """The CLI's `run`: validate everything, search, write the run folder; returns the summary."""
+    """The CLI's `run`: validate everything, search, write the run folder; returns the summary.
+    `settings` are dotted ({'generation.population': 20}), as text when `from_text`."""
     env = envs.make_env(env_name, **(env_params or {}))
-    algo = algorithms.make(algo_name, env, budget, **(settings or {}))
+    algo = algorithms.build(algo_name, env, budget, settings, from_text=from_text)
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("seeds: need at least one seed")
     out = Path(out)
     config = {
-        "algo": algorithms.resolve(algo_name).name,
+        "algo": algo.name,
         "env": env_name,
         "env_params": dict(env_params or {}),
         "budget": int(budget),
         "seeds": seeds,
-        "settings": dataclasses.asdict(algo.config),
+        "settings": config_lib.to_dict(algo.config),
     }
     if resume and (out / "config.json").exists():
         previous = json.loads((out / "config.json").read_text())
@@ -259,21 +262,19 @@ def archive_arrays(archive, seed_index: int) -> dict[str, np.ndarray]:
     return {k: np.asarray(v)[seed_index, :n] for k, v in fields.items() if v is not None}
 
 
-AREA_FIELDS = ("max_reward", "rewarded", "exploit_assigned")  # metrics with one value per reward area
-
-
-def metrics_table(history: History, seeds) -> tuple[list[str], list[list]]:
-    """Long-format rows (seed, step, every metric; vectors spread over columns)."""
-    fields = list(history.arrays)
+def metrics_table(history: History, seeds, fields) -> tuple[list[str], list[list]]:
+    """Long-format rows (seed, step, every metric; vectors spread over columns, one per reward
+    area for the fields that declare it)."""
+    per_area = {f.name for f in fields if f.per_area}
     header, columns = ["seed", "step"], []
-    for name in fields:
+    for name in history.arrays:
         a = history.arrays[name]
         if a.ndim == 2:
             header.append(name)
             columns.append((name, None))
         else:
             for i in range(a.shape[2]):
-                header.append(f"{name}_area{i}" if name in AREA_FIELDS else f"{name}_{i}")
+                header.append(f"{name}_area{i}" if name in per_area else f"{name}_{i}")
                 columns.append((name, i))
     rows = []
     for s_idx, seed in enumerate(seeds):
@@ -289,16 +290,16 @@ def metrics_table(history: History, seeds) -> tuple[list[str], list[list]]:
 def learned_analysis(out: Path, algo, state, archive, seeds, plots: bool) -> dict:
     """For learned spaces: the learned-vs-ground-truth distance correlation of each seed's
     archive, and (with plots) reconstructions of the first seed's archived frames."""
-    space = analysis.learned_space(algo)
-    if space is None or archive is None:
+    if not algo.descriptor.learned or archive is None:
         return {}
+    space = algo.descriptor.space(algo.task)
     per_seed = [archive_arrays(archive, i) for i in range(len(seeds))]
     result = {"learned_gt_correlation": [round(analysis.distance_correlation(a["descriptor"], a["point"]), 4)
                                          for a in per_seed]}
     if plots and len(per_seed[0]["descriptor"]):
         from qdjax import plots as qplots
 
-        ae = jax.tree.map(lambda x: x[0], state.learner.ae)
+        ae = jax.tree.map(lambda x: x[0], state.descriptor.ae)
         frames, recs = analysis.reconstructions(space, ae, per_seed[0]["render_states"])
         qplots.save_reconstructions(out / "reconstructions.png", frames, recs, f"seed {seeds[0]}: archived final frames")
         result["files"] = ["reconstructions.png"]
@@ -309,7 +310,7 @@ def write_results(out: Path, env, algo, config, state, history: History, wall: f
     seeds = config["seeds"]
     n_areas = len(env.reward_radii)
     h = history.arrays
-    qio.write_csv(out / "metrics.csv", *metrics_table(history, seeds))
+    qio.write_csv(out / "metrics.csv", *metrics_table(history, seeds, algo.fields))
 
     files = ["config.json", "metrics.csv", CHECKPOINT]
     archives = algo.archives(state)

@@ -1,18 +1,34 @@
-"""Multi-objective selection: non-dominated sorting, crowding distance and NSGA-II survival.
+"""Exploration selection: who survives a generation, and who breeds the next one.
 
-All objectives are maximised. Everything works on padded arrays with a mask: masked-out entries
-neither dominate nor are dominated, get the worst rank and are selected last. Truncation on one
-score lives in `qdjax.population.top_indices`.
+A selection part scores the candidates of a generation (parents and offspring) from their
+novelty, surprise and reward (`Scores`) and picks the next population:
 
-The crowding distance is Deb et al.'s (2002): within each front, per objective, the normalised
-gap between a point's two neighbours (the front's extreme points get +inf). The authors' code
-used a variant that mixes sorted and unsorted indices and normalises by the whole population's
-range; it is not reproduced.
+novelty    (mu + lambda) truncation on novelty (NS and its relatives)
+surprise   truncation on surprise, the autoencoder's reconstruction error (TAXO-S)
+alternate  TAXONS' coin flip between the two each generation, novelty only during a warm-up
+nsga2      NSGA-II (non-dominated sorting, crowding distance) on named objectives (MOO-NR on
+           novelty and reward, STAX on novelty and surprise)
+offspring  the offspring replace the population (random search, with `genome.Resample`)
+archive    parents drawn uniformly from the archive, no population of its own (MAP-Elites)
+
+`criterion` is the single score that truncation and `archive.Best` rank by. All objectives are
+maximised. The multi-objective machinery works on padded arrays with a mask: masked-out entries
+neither dominate nor are dominated, get the worst rank and are selected last. The crowding
+distance is Deb et al.'s (2002): within each front, per objective, the normalised gap between a
+point's two neighbours (the front's extreme points get +inf). The authors' code used a variant
+that mixes sorted and unsorted indices and normalises by the whole population's range; it is not
+reproduced.
 """
 from __future__ import annotations
 
+import dataclasses
+from typing import ClassVar
+
+import flax.struct
 import jax
 import jax.numpy as jnp
+
+from qdjax.config import Part, check_number, check_int, fail, setting
 
 
 def dominance(objectives, mask):
@@ -67,3 +83,113 @@ def nsga2_select(objectives, mask, n: int):
     order = jnp.lexsort((-crowd, ranks))
     idx = order[:n]
     return idx, mask[idx]
+
+
+def top_indices(scores, mask, n: int):
+    """Indices of the n best masked-in scores (masked-out entries last), and whether each is valid."""
+    idx = jax.lax.top_k(jnp.where(mask, scores, -jnp.inf), n)[1]
+    return idx, mask[idx]
+
+
+@flax.struct.dataclass
+class Scores:
+    """What a generation's candidates (parents then offspring) are judged on."""
+
+    novelty: jax.Array  # (N,) against parents, offspring and the archives (zeros when not needed)
+    surprise: jax.Array | None  # (N,) reconstruction error (learned descriptors), else None
+    reward: jax.Array  # (N,)
+
+
+class Selection(Part):
+    KINDS = {}
+    needs_novelty: ClassVar[bool] = True
+    needs_surprise: ClassVar[bool] = False
+    keeps_population: ClassVar[bool] = True  # False: parents come from the archive (MAP-Elites)
+
+    def criterion(self, key, scores: Scores, generation):
+        """The score of truncation and of the archive's `best` policy (novelty by default)."""
+        return scores.novelty
+
+    def survivors(self, scores: Scores, criterion, mask, n: int):
+        """Indices into parents ++ offspring of the next population of n."""
+        return top_indices(criterion, mask, n)[0]
+
+
+@dataclasses.dataclass(frozen=True)
+class Novelty(Selection):
+    kind = "novelty"
+    summary = "(mu + lambda) truncation on novelty"
+
+
+@dataclasses.dataclass(frozen=True)
+class Surprise(Selection):
+    kind = "surprise"
+    summary = "(mu + lambda) truncation on surprise (TAXO-S)"
+    needs_surprise = True
+
+    def criterion(self, key, scores: Scores, generation):
+        return scores.surprise
+
+
+@dataclasses.dataclass(frozen=True)
+class Alternate(Selection):
+    kind = "alternate"
+    summary = "TAXONS: each generation truncation on novelty or on surprise, drawn at random"
+    needs_surprise = True
+    warmup: int = setting(30, "generations of novelty only before the draws start (the authors' TAXONS)")
+    p_surprise: float = setting(0.5, "probability of selecting on surprise in a generation")
+
+    def validate(self, name: str) -> None:
+        check_int(f"{name}.warmup", self.warmup, 0)
+        check_number(f"{name}.p_surprise", self.p_surprise, 0.0, 1.0)
+
+    def criterion(self, key, scores: Scores, generation):
+        use_surprise = (generation >= self.warmup) & (jax.random.uniform(key) < self.p_surprise)
+        return jnp.where(use_surprise, scores.surprise, scores.novelty)
+
+
+OBJECTIVES = ("novelty", "surprise", "reward")
+
+
+@dataclasses.dataclass(frozen=True)
+class NSGA2(Selection):
+    kind = "nsga2"
+    summary = "NSGA-II on named objectives (MOO-NR: novelty, reward; STAX: novelty, surprise)"
+    objectives: tuple[str, ...] = setting(("novelty", "reward"), "objectives, maximised: " + ", ".join(OBJECTIVES))
+
+    @property
+    def needs_surprise(self) -> bool:  # type: ignore[override]
+        return "surprise" in self.objectives
+
+    def validate(self, name: str) -> None:
+        if len(self.objectives) < 1 or any(o not in OBJECTIVES for o in self.objectives):
+            fail(f"{name}.objectives", ",".join(self.objectives), f"must be a list of {', '.join(OBJECTIVES)}")
+
+    def survivors(self, scores: Scores, criterion, mask, n: int):
+        return nsga2_select(jnp.stack([getattr(scores, o) for o in self.objectives], -1), mask, n)[0]
+
+
+@dataclasses.dataclass(frozen=True)
+class Offspring(Selection):
+    kind = "offspring"
+    summary = "the offspring replace the population (random search)"
+    needs_novelty = False
+
+    def check(self, search) -> None:
+        if search.offspring_size != search.pop_size:
+            fail("generation.offspring_per_parent", search.config.generation.offspring_per_parent,
+                 "must be 1 with selection=offspring: the offspring replace the population")
+
+    def survivors(self, scores: Scores, criterion, mask, n: int):
+        return mask.shape[0] - n + jnp.arange(n)
+
+
+@dataclasses.dataclass(frozen=True)
+class FromArchive(Selection):
+    kind = "archive"
+    summary = "parents drawn uniformly from the archive; no population of its own (MAP-Elites)"
+    needs_novelty = False
+    keeps_population = False
+
+    def survivors(self, scores: Scores, criterion, mask, n: int):
+        return jnp.arange(n)  # the population is unused: it stays as it was

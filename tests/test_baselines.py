@@ -62,18 +62,19 @@ def test_baselines_spend_the_budget_exactly_and_store_what_they_found(point, nam
 
 
 def test_cma_me_emitters_restart_when_they_store_nothing(point):
-    algo = qdjax.make("cma_me", point, budget=2000, n_emitters=4, emitter_pop=6)
+    algo = qdjax.make("cma_me", point, budget=2000, generation={"population": 4}, exploitation={"population": 6})
     s = jax.jit(algo.init)(jax.random.key(0))
     step = jax.jit(algo.step)
-    means = np.asarray(s.cma.mean).copy()
+    cma = lambda s: s.exploitation.cma
+    means = np.asarray(cma(s).mean).copy()
     for _ in range(20):
         s, _ = step(s)
     # Restarted emitters sit on an elite's genome with the initial step size again.
-    std = np.asarray(s.cma.std)
-    assert np.any(np.isclose(std, 0.5)) or not np.allclose(np.asarray(s.cma.mean), means)
-    elites = np.asarray(s.grid.data.genome)[np.asarray(s.grid.filled)]
+    std = np.asarray(cma(s).std)
+    assert np.any(np.isclose(std, 0.5)) or not np.allclose(np.asarray(cma(s).mean), means)
+    elites = np.asarray(s.archive.data.genome)[np.asarray(s.archive.filled)]
     fresh = np.isclose(std, 0.5)
-    for m in np.asarray(s.cma.mean)[fresh]:
+    for m in np.asarray(cma(s).mean)[fresh]:
         assert np.any(np.all(np.isclose(elites, m, atol=1e-6), axis=1))
 
 
@@ -81,11 +82,13 @@ def test_moo_nr_survivors_are_the_nsga2_selection(point):
     from qdjax.novelty import knn_novelty
     from qdjax.selection import nsga2_select
 
-    algo = qdjax.make("moo_nr", point, budget=600, pop_size=20)
+    from qdjax import genome
+
+    algo = qdjax.make("moo_nr", point, budget=600, generation={"population": 20})
     s = jax.jit(algo.init)(jax.random.key(4))
     new, _ = jax.jit(algo.step)(s)
     _, k_gen, k_desc, _ = jax.random.split(s.key, 4)
-    off = jax.jit(algo.evaluate)(k_desc, algo.breed(k_gen, s.population))
+    off = jax.jit(algo.evaluate)(k_desc, genome.mutate(k_gen, jnp.repeat(s.population.genome, 2, axis=0), 0.05))
     union_d = jnp.concatenate([s.population.descriptor, off.descriptor])
     union_r = jnp.concatenate([s.population.reward, off.reward])
     nov = knn_novelty(union_d, union_d, jnp.ones(60, bool), 15)

@@ -18,7 +18,7 @@ import qdjax.run
 from qdjax import cli
 from qdjax import io as qio
 
-TINY = ["--budget", "140", "--set", "pop_size=20", "--set", "env.episode_length=60", "--no-progress"]
+TINY = ["--budget", "140", "--set", "generation.population=20", "--set", "env.episode_length=60", "--no-progress"]
 
 
 @pytest.fixture
@@ -41,6 +41,21 @@ def test_list_names_algorithms_and_envs(capsys):
     assert code == 0
     for name in ("ns", "pns", "rns", "rs", "rnd", "hardmaze"):
         assert name in out
+    lines = {line.split()[0]: line for line in out.splitlines() if line.startswith("  ")}
+    assert "STAX-ALT_multi:" in lines["stax_alt_multi"]
+    for env in envs.ENVIRONMENTS:  # one described line each, never a dataclass signature
+        assert "(" not in lines[env].split(None, 1)[1].split(":")[0] or "=" not in lines[env], lines[env]
+        assert len(lines[env].split()) > 3
+
+
+def test_show_prints_the_composition_and_every_setting(capsys):
+    code, out, _ = run_cli(capsys, "show", "stax")
+    assert code == 0
+    assert "descriptor = learned" in out and "selection = nsga2" in out and "exploitation = elitist" in out
+    assert "descriptor.frames = 5" in out and "selection.objectives = novelty,surprise" in out
+    assert "scheduler.chunk_size = 1000   K_Bud" in out and "generation.k = 15" in out
+    code, _, err = run_cli(capsys, "show", "nope")
+    assert code == 2 and "unknown algorithm 'nope'" in err
 
 
 @pytest.mark.parametrize(
@@ -48,11 +63,17 @@ def test_list_names_algorithms_and_envs(capsys):
     [
         (["run", "nope", "hardmaze"], "unknown algorithm 'nope'; valid: cma_me, me, moo_nr, ns, ns_multi, nt, pns, rns, rs, serene, stax,"),
         (["run", "ns", "mars"], "unknown environment 'mars'; valid: billiard, collectball, curling, hardmaze, point2d, redundant_arm"),
-        (["run", "ns", "hardmaze", "--set", "bogus=1"], "unknown --set key 'bogus'"),
-        (["run", "ns", "hardmaze", "--set", "env.gravity=1"], "unknown --set key 'env.gravity'"),
-        (["run", "ns", "hardmaze", "--set", "sigma=-0.1"], "sigma=-0.1 is invalid: must be a finite number > 0"),
-        (["run", "ns", "hardmaze", "--set", "k=300"], "k=300 is invalid: must be < the smallest reference set"),
-        (["run", "ns", "hardmaze", "--set", "k=abc"], "k='abc' is invalid: must be an integer"),
+        (["run", "ns", "hardmaze", "--set", "bogus=1"], "unknown setting 'bogus'"),
+        (["run", "ns", "hardmaze", "--set", "k=10"], "unknown setting 'k'; did you mean generation.k?"),
+        (["run", "ns", "hardmaze", "--set", "env.gravity=1"], "unknown setting 'env.gravity'"),
+        (["run", "ns", "hardmaze", "--set", "variation.sigma=-0.1"],
+         "variation.sigma=-0.1 is invalid: must be a finite number > 0"),
+        (["run", "ns", "hardmaze", "--set", "generation.k=300"],
+         "generation.k=300 is invalid: must be < the smallest reference set"),
+        (["run", "ns", "hardmaze", "--set", "generation.k=abc"], "generation.k='abc' is invalid: must be an integer"),
+        (["run", "ns", "hardmaze", "--set", "descriptor.epochs=5"],
+         "unknown setting 'descriptor.epochs': descriptor is 'ground_truth' and it has no settings"),
+        (["run", "serene", "hardmaze", "--set", "scheduler=bandit"], "scheduler='bandit' is invalid: must be one of"),
         (["run", "ns", "hardmaze", "--set", "descriptor=pixels"], "descriptor='pixels' is invalid: must be one of"),
         (["run", "ns", "hardmaze", "--seeds", "0"], "--seeds=0 is invalid"),
         (["run", "ns", "hardmaze", "--set", "env.episode_length=0"], "episode_length=0: must be >= 1"),
@@ -101,7 +122,7 @@ def test_interrupted_run_leaves_no_summary(tmp_path, monkeypatch):
 
     monkeypatch.setattr(qdjax.run.Runner, "advance", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        qdjax.run.run_to_dir("ns", "hardmaze", 140, [0], out, settings={"pop_size": 20},
+        qdjax.run.run_to_dir("ns", "hardmaze", 140, [0], out, settings={"generation.population": 20},
                              env_params={"episode_length": 60}, progress=False)
     assert (out / "config.json").exists()
     assert (out / "checkpoint.npz").exists()
@@ -124,7 +145,8 @@ def test_run_folder_contents(finished_run):
     assert summary["evaluations"] == [140, 140]
     assert len(summary["coverage"]) == 2 and all(0 < c <= 100 for c in summary["coverage"])
     config = json.loads((finished_run / "config.json").read_text())
-    assert config["settings"]["pop_size"] == 20 and config["env_params"] == {"episode_length": 60}
+    assert config["settings"]["generation"]["population"] == 20 and config["env_params"] == {"episode_length": 60}
+    assert config["settings"]["selection"]["kind"] == "novelty"
     rows = (finished_run / "metrics.csv").read_text().strip().splitlines()
     assert rows[0].startswith("seed,step,evaluations,coverage")
     assert len(rows) == 1 + 2 * (1 + 3)  # header + 2 seeds x (init + 3 generations)
@@ -149,7 +171,7 @@ def test_resume_continues_a_checkpointed_run(tmp_path, monkeypatch):
         return real_extend(self, metrics, n)
 
     monkeypatch.setattr(qdjax.run.History, "extend", stop_after_first_chunk)
-    args = dict(settings={"pop_size": 20}, env_params={"episode_length": 60}, progress=False, chunk_steps=1,
+    args = dict(settings={"generation.population": 20}, env_params={"episode_length": 60}, progress=False, chunk_steps=1,
                 checkpoint_seconds=0.0)
     with pytest.raises(KeyboardInterrupt):
         qdjax.run.run_to_dir("ns", "hardmaze", 140, [0], out, **args)
@@ -170,7 +192,7 @@ def test_every_algorithm_family_runs_on_every_env_through_the_cli(capsys, tmp_pa
     for algo in ("ns", "rs"):
         out = tmp_path / f"{algo}_{env_name}"
         code, stdout, err = run_cli(capsys, "run", algo, env_name, "--out", str(out), "--no-plots", "--budget", "60",
-                                    "--set", "pop_size=10", "--set", "env.episode_length=20", "--no-progress")
+                                    "--set", "generation.population=10", "--set", "env.episode_length=20", "--no-progress")
         assert code == 0, err
         summary = json.loads((out / "summary.json").read_text())
         assert summary["evaluations"] == [60] and 0 < summary["coverage"][0] <= 100
@@ -180,7 +202,7 @@ def test_every_algorithm_family_runs_on_every_env_through_the_cli(capsys, tmp_pa
 def test_reward_aware_algorithms_write_their_plots_and_summary(capsys, tmp_path, algo):
     out = tmp_path / algo
     code, _, err = run_cli(capsys, "run", algo, "point2d", "--budget", "1300", "--seeds", "2", "--out", str(out),
-                           "--no-progress", *(["--set", "chunk_size=200"] if algo == "serene" else []))
+                           "--no-progress", *(["--set", "scheduler.chunk_size=200"] if algo == "serene" else []))
     assert code == 0, err
     summary = json.loads((out / "summary.json").read_text())
     assert summary["evaluations"] == [1300, 1300]
@@ -200,7 +222,7 @@ def test_states_have_no_weak_types_so_a_resumed_run_reuses_its_compiled_program(
     # A checkpoint stores plain dtypes; a weak-typed leaf would come back strong, change the
     # program's signature and miss the compilation cache (a STAX compile is minutes).
     env = envs.make_env("point2d", episode_length=10)
-    settings = {} if algo in ("me", "cma_me") else {"pop_size": 20}
+    settings = {} if algo in ("me", "cma_me") else {"generation": {"population": 20}}
     shapes = jax.eval_shape(qdjax.make(algo, env, 2000, **settings).init, jax.random.key(0))
     weak = [jax.tree_util.keystr(p) for p, x in jax.tree_util.tree_leaves_with_path(shapes) if x.weak_type]
     assert weak == []

@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 
 from qdjax import emitters as em
-from qdjax import scheduler as sched
-from qdjax.population import Individuals
+from qdjax.individuals import Individuals
 
 P, W, R = 6, 130, 5
 
@@ -133,21 +132,3 @@ def test_candidate_buffer_keeps_the_most_novel_when_full():
     c = em.add_candidates(c, individuals(4), jnp.ones(4), jnp.array([0.4, 0.1, 0.9, 0.5]), jnp.array([True] * 4))
     assert int(c.dropped) == 1
     np.testing.assert_allclose(np.sort(np.asarray(c.novelty)[np.asarray(c.valid)]), [0.4, 0.5, 0.9])
-
-
-def test_schedulers_explore_first_and_when_there_is_no_work():
-    s = sched.init_scheduler()
-    for kind in ("fixed", "time", "ucb"):
-        assert int(sched.choose(kind, jax.random.key(0), s, 0, 100, 0.0, 1.0, jnp.bool_(True))) == sched.EXPLORE
-    s = sched.update(s, sched.EXPLORE, -0.5)
-    assert int(sched.choose("fixed", jax.random.key(0), s, 0, 100, 0.0, 1.0, jnp.bool_(False))) == sched.EXPLORE
-    assert int(sched.choose("fixed", jax.random.key(0), s, 0, 100, 0.0, 1.0, jnp.bool_(True))) == sched.EXPLOIT
-    # UCB tries the unpulled arm, then follows Q + c sqrt(log t / n) with step 1/n.
-    assert int(sched.choose("ucb", jax.random.key(0), s, 0, 100, 0.5, 1.0, jnp.bool_(True))) == sched.EXPLOIT
-    s = sched.update(s, sched.EXPLOIT, 0.8)
-    np.testing.assert_allclose(np.asarray(s.q), [-0.5, 0.8])
-    s = sched.update(s, sched.EXPLOIT, 0.2)
-    np.testing.assert_allclose(np.asarray(s.q), [-0.5, 0.5])
-    # time: explores with probability (budget left) / budget
-    picks = [int(sched.choose("time", jax.random.key(i), s, 75, 100, 0.5, 1.0, jnp.bool_(True))) for i in range(400)]
-    assert 0.18 < 1 - np.mean(picks) < 0.32

@@ -161,49 +161,53 @@ def stored_matches_fresh_encode(space, ae, ind, mask):
     np.testing.assert_allclose(np.asarray(ind.surprise)[mask], np.asarray(s)[mask], atol=2e-5)
 
 
-TINY_NS = dict(pop_size=10, k=5, ae_interval=2, ae_epochs=1)
+TINY_NS = dict(generation={"population": 10, "k": 5}, descriptor={"interval": 2, "epochs": 1})
+TINY_STAX = dict(generation={"population": 10, "k": 5}, scheduler={"chunk_size": 80})
 
 
 def test_taxons_descriptors_equal_a_fresh_encode_after_training(point):
     algo = qdjax.make("taxons", point, 200, **TINY_NS)
     s = algo.init(jax.random.key(0))
     step = jax.jit(algo.step)
-    init_params = s.learner.ae.params
+    init_params = s.descriptor.ae.params
     s, m = step(s)
     assert int(m.ae_trainings) == 0
     s, m = step(s)  # the second generation trains
     assert int(m.ae_trainings) == 1 and int(m.ae_epochs) == 1
-    assert any(not np.allclose(x, y) for x, y in zip(jax.tree.leaves(init_params), jax.tree.leaves(s.learner.ae.params)))
-    stored_matches_fresh_encode(algo.space, s.learner.ae, s.archive.data, s.archive.mask)
-    stored_matches_fresh_encode(algo.space, s.learner.ae, s.population, np.ones(10, bool))
+    assert any(not np.allclose(x, y) for x, y in zip(jax.tree.leaves(init_params), jax.tree.leaves(s.descriptor.ae.params)))
+    space = algo.descriptor.space(algo.task)
+    stored_matches_fresh_encode(space, s.descriptor.ae, s.archive.data, s.archive.mask)
+    stored_matches_fresh_encode(space, s.descriptor.ae, s.population, np.ones(10, bool))
 
 
 def test_nt_never_changes_its_autoencoder(point):
     algo = qdjax.make("nt", point, 200, **TINY_NS)
     s = algo.init(jax.random.key(0))
-    before = jax.tree.leaves(s.learner.ae)
+    before = jax.tree.leaves(s.descriptor.ae)
     step = jax.jit(algo.step)
     for _ in range(4):
         s, m = step(s)
     assert int(m.ae_trainings) == 2  # the schedule ran ...
-    for x, y in zip(before, jax.tree.leaves(s.learner.ae)):  # ... and the AE never moved
+    for x, y in zip(before, jax.tree.leaves(s.descriptor.ae)):  # ... and the AE never moved
         np.testing.assert_array_equal(x, y)
 
 
 def test_reset_reinitialises_the_autoencoder(point):
-    algo = qdjax.make("stax_nt_reset", point, 400, pop_size=10, k=5, chunk_size=80)
-    c = algo.config
-    space = algo.ns.space
-    lr = algo.ns.init_learner(jax.random.key(3))
+    algo = qdjax.make("stax_nt_reset", point, 400, **TINY_STAX)
+    part = algo.descriptor
+    space = part.space(algo.task)
+    lr = part.init(jax.random.key(3), algo.task, algo)
     rs = jnp.zeros((4, 5, point.render_state_size))
     mask = jnp.ones((4,), bool)
     key = jax.random.key(9)
-    new, _ = learned.update(space, c, lr, key, rs, mask, [])  # due: the first training time
+    new, changed = learned.update(space, part, lr, key, rs, mask)  # due: the first training time
+    assert bool(changed)
     fresh = ae_lib.init_ae("stax", jax.random.split(key)[0])
     for x, y in zip(jax.tree.leaves(new.ae), jax.tree.leaves(fresh)):
         np.testing.assert_array_equal(x, y)
     assert any(not np.array_equal(x, y) for x, y in zip(jax.tree.leaves(new.ae.params), jax.tree.leaves(lr.ae.params)))
-    later, _ = learned.update(space, c, new, key, rs, mask, [])  # interval 2: not due yet
+    later, changed = learned.update(space, part, new, key, rs, mask)  # interval 2: not due yet
+    assert not bool(changed)
     for x, y in zip(jax.tree.leaves(later.ae), jax.tree.leaves(new.ae)):
         np.testing.assert_array_equal(x, y)
 
@@ -219,7 +223,8 @@ class GenerousPoint(Point2D):
 def stax_run():
     """STAX steps on Point2D (two reward areas) until its emitters have run: the first step and
     the third (exploration chunks 1 and 3) train."""
-    algo = qdjax.make("stax", GenerousPoint(), 2000, pop_size=10, k=5, chunk_size=200, ae_epochs=2)
+    algo = qdjax.make("stax", GenerousPoint(), 2000, generation={"population": 10, "k": 5}, scheduler={"chunk_size": 200},
+                      descriptor={"epochs": 2})
     s = algo.init(jax.random.key(1))
     step = jax.jit(algo.step)
     s, m1 = step(s)
@@ -234,29 +239,29 @@ def test_stax_reencodes_everything_stored(stax_run):
     algo, s, m1, m2 = stax_run
     assert int(m1.ae_trainings) == 1 and int(m2.ae_trainings) == ae_lib.training_chunks(int(m2.explore_chunks)).__len__()
     assert int(m2.emitters_created) > 0 and int(m2.exploit_chunks) > 0
-    space, ae = algo.ns.space, s.learner.ae
+    space, ae, x = algo.descriptor.space(algo.task), s.descriptor.ae, s.exploitation
     # Stored before the last training time and re-encoded then, or described since with the same AE:
     stored_matches_fresh_encode(space, ae, s.archive.data, s.archive.mask)
-    stored_matches_fresh_encode(space, ae, s.reward_archive.data, s.reward_archive.mask)
+    stored_matches_fresh_encode(space, ae, x.reward_archive.data, x.reward_archive.mask)
     stored_matches_fresh_encode(space, ae, s.population, np.ones(10, bool))
-    stored_matches_fresh_encode(space, ae, s.candidates.ancestor, s.candidates.valid)
-    stored_matches_fresh_encode(space, ae, s.emitters.pop, np.repeat(np.asarray(s.emitters.active)[:, None], 6, 1))
+    stored_matches_fresh_encode(space, ae, x.candidates.ancestor, x.candidates.valid)
+    stored_matches_fresh_encode(space, ae, x.emitters.pop, np.repeat(np.asarray(x.emitters.active)[:, None], 6, 1))
     assert s.population.descriptor.shape == (10, 50)  # 5 frames x 10 codes
 
 
 def test_stax_right_after_training_matches_fresh_encode(point):
-    algo = qdjax.make("stax", point, 600, pop_size=10, k=5, chunk_size=80, ae_epochs=2)
+    algo = qdjax.make("stax", point, 600, **TINY_STAX, descriptor={"epochs": 2})
     s = algo.init(jax.random.key(1))
-    s = jax.jit(algo.explore)(s)  # exploration chunk 1 ends with a training and a re-encode
-    assert int(s.learner.status.trainings) == 1
-    ae = s.learner.ae
-    stored_matches_fresh_encode(algo.ns.space, ae, s.offspring, s.offspring_valid)
-    stored_matches_fresh_encode(algo.ns.space, ae, s.candidates.ancestor, s.candidates.valid)
+    s = jax.jit(algo.explore_chunk)(s)  # exploration chunk 1 ends with a training and a re-encode
+    assert int(s.descriptor.status.trainings) == 1
+    ae, space = s.descriptor.ae, algo.descriptor.space(algo.task)
+    stored_matches_fresh_encode(space, ae, s.offspring, s.offspring_valid)
+    stored_matches_fresh_encode(space, ae, s.exploitation.candidates.ancestor, s.exploitation.candidates.valid)
 
 
 def test_stax_with_an_untrained_ae_and_no_reward_runs():
     env = envs.make_env("hardmaze", episode_length=20)  # no reward area is reachable in 20 steps
-    algo = qdjax.make("stax_nt", env, 400, pop_size=10, k=5, chunk_size=80)
+    algo = qdjax.make("stax_nt", env, 400, **TINY_STAX)
     s = algo.init(jax.random.key(0))
     step = jax.jit(algo.step)
     for _ in range(algo.n_steps):
@@ -267,7 +272,7 @@ def test_stax_with_an_untrained_ae_and_no_reward_runs():
 
 def test_public_api_jit_and_vmap_over_seeds(point):
     """`stax_init, stax_step = qdjax.functions(...)`: vmap over seeds equals separate runs."""
-    init, step = qdjax.functions("stax", point, 300, pop_size=10, k=5, chunk_size=80, ae_epochs=1)
+    init, step = qdjax.functions("stax", point, 300, **TINY_STAX, descriptor={"epochs": 1})
     keys = jax.random.split(jax.random.key(5), 2)
     batched, bm = jax.jit(jax.vmap(step))(jax.vmap(init)(keys))
     assert bm.ae_trainings.tolist() == [1, 1]
@@ -286,7 +291,7 @@ def test_taxons_explores_more_than_random_baselines():
 
     env = envs.make_env("hardmaze")
     coverage = {}
-    for name, kw in (("rs", {}), ("rns", {}), ("taxons", dict(ae_interval=5, ae_epochs=1))):
+    for name, kw in (("rs", {}), ("rns", {}), ("taxons", dict(descriptor={"interval": 5, "epochs": 1}))):
         _, history, _ = run_search(qdjax.make(name, env, 4000, **kw), [0, 1, 2])
         coverage[name] = history.final("coverage")
     assert coverage["taxons"].mean() > coverage["rns"].mean() + 1.0
@@ -313,7 +318,8 @@ def test_cli_writes_learned_analysis(tmp_path):
 
     out = tmp_path / "taxons"
     main(["run", "taxons", "point2d", "--budget", "200", "--seeds", "1", "--out", str(out), "--no-progress",
-          "--set", "pop_size=10", "--set", "k=5", "--set", "ae_interval=2", "--set", "ae_epochs=1"])
+          "--set", "generation.population=10", "--set", "generation.k=5", "--set", "descriptor.interval=2",
+          "--set", "descriptor.epochs=1"])
     summary = json.loads((out / "summary.json").read_text())
     (corr,) = summary["learned_gt_correlation"]
     assert -1.0 <= corr <= 1.0

@@ -14,7 +14,7 @@ from qdjax.run import run_search
 @pytest.fixture(scope="module")
 def tiny_ns(short_maze):
     # Initial 20 + 3 generations of 40 + a partial one of 10 (exactness of the last step).
-    return qdjax.make("ns", short_maze, budget=20 + 3 * 40 + 10, pop_size=20, offspring_per_parent=2)
+    return qdjax.make("ns", short_maze, budget=20 + 3 * 40 + 10, generation={"population": 20, "offspring_per_parent": 2})
 
 
 def test_genome_size_and_step_shapes(tiny_ns):
@@ -35,7 +35,7 @@ def test_budget_is_spent_exactly_and_archive_grows_by_five(tiny_ns):
         evals.append(int(m.evaluations))
         sizes.append(int(m.archive_size))
     assert tiny_ns.n_steps == 4
-    assert evals == [60, 100, 140, 150] and evals[-1] == tiny_ns.config.budget
+    assert evals == [60, 100, 140, 150] and evals[-1] == tiny_ns.budget
     assert sizes == [5, 10, 15, 20]
     # Archived genomes are offspring that were evaluated: each is a mutation of some parent,
     # hence within the bounds and never a padding row of zeros.
@@ -49,7 +49,7 @@ def test_generation_replayed_in_numpy(short_maze):
     archive); survivors = the M most novel; 5 archived entries drawn from the offspring."""
     from qdjax import genome
 
-    algo = qdjax.make("ns", short_maze, budget=300, pop_size=10, offspring_per_parent=2, k=3)
+    algo = qdjax.make("ns", short_maze, budget=300, generation={"population": 10, "offspring_per_parent": 2, "k": 3})
     state = jax.jit(algo.init)(jax.random.key(2))
     new, _ = jax.jit(algo.step)(state)
     _, k_gen, k_desc, _ = jax.random.split(state.key, 4)
@@ -94,7 +94,7 @@ def test_jit_step_and_vmap_over_seeds_equal_separate_runs(tiny_ns):
 
 @pytest.mark.parametrize("name,dim", [("pns", 63), ("rns", 10), ("ns_multi", 10), ("rs", 2)])
 def test_baselines_descriptor_spaces(short_maze, name, dim):
-    algo = qdjax.make(name, short_maze, budget=300, pop_size=20)
+    algo = qdjax.make(name, short_maze, budget=300, generation={"population": 20})
     state = jax.jit(algo.init)(jax.random.key(0))
     state, m = jax.jit(algo.step)(state)
     assert state.population.descriptor.shape[-1] == dim

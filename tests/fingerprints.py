@@ -1,0 +1,73 @@
+"""Fingerprints of every registry algorithm: the archives and coverage of a short run on the
+toy Point2D task (two seeds under vmap), so that a refactoring can prove it changed no result.
+
+`python tests/fingerprints.py` writes tests/data/fingerprints.npz; tests/test_fingerprints.py
+reruns the same runs and compares. Regenerate only when a change is meant to alter results,
+and say which algorithms changed and why in the commit.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import envs  # noqa: E402
+import qdjax  # noqa: E402
+from qdjax.run import run_search  # noqa: E402
+
+OUT = ROOT / "tests" / "data" / "fingerprints.npz"
+SEEDS = (0, 1)
+NS_SMALL = {"generation.population": 20, "variation.sigma": 0.3}  # 20 + 10 generations of 40
+SERENE_SMALL = {"generation.population": 20, "scheduler.chunk_size": 120, "exploitation.max_emitters": 16,
+                "exploitation.max_candidates": 32, "variation.sigma": 0.3}
+LEARNED = {"descriptor.epochs": 2}
+TAXONS = {**NS_SMALL, **LEARNED, "descriptor.interval": 3}
+
+#: name -> (budget, settings)
+RUNS = {
+    "ns": (420, NS_SMALL), "ns_multi": (420, NS_SMALL), "pns": (420, NS_SMALL), "rns": (420, NS_SMALL),
+    "rs": (420, {"generation.population": 20}), "moo_nr": (420, NS_SMALL),  # (random search has no sigma)
+    "me": (2550, {}), "cma_me": (2000, {"generation.population": 4}),
+    "taxons": (420, TAXONS), "taxo_n": (420, TAXONS), "taxo_s": (420, TAXONS), "nt": (420, TAXONS),
+    "serene": (2000, SERENE_SMALL),
+    **{name: (1000, {**SERENE_SMALL, **LEARNED}) for name in
+       ("stax", "stax_single", "stax_alt_multi", "stax_alt_single", "stax_nt", "stax_nt_reset", "stax_reset")},
+}
+
+
+def nested(settings: dict) -> dict:
+    """{'a.b': v} -> {'a': {'b': v}}: make()'s keyword form."""
+    out: dict = {}
+    for key, value in settings.items():
+        part, field = key.split(".")
+        out.setdefault(part, {})[field] = value
+    return out
+
+
+def fingerprint(name: str) -> dict[str, np.ndarray]:
+    budget, settings = RUNS[name]
+    algo = qdjax.make(name, envs.make_env("point2d"), budget, **nested(settings))
+    state, history, _ = run_search(algo, SEEDS)
+    out = {f"{name}/{k}": history.final(k) for k in ("evaluations", "coverage", "coverage_all", "max_reward")}
+    for archive_name, archive in algo.archives(state).items():
+        counts = np.asarray(archive.count)
+        out[f"{name}/{archive_name}/count"] = counts
+        for field in ("genome", "descriptor", "point", "reward"):
+            values = np.asarray(getattr(archive.data, field))
+            out[f"{name}/{archive_name}/{field}"] = np.concatenate([values[i, :c] for i, c in enumerate(counts)])
+    return out
+
+
+if __name__ == "__main__":
+    names = sys.argv[1:] or sorted(RUNS)
+    data = dict(np.load(OUT)) if OUT.exists() else {}
+    for name in names:
+        data = {k: v for k, v in data.items() if not k.startswith(f"{name}/")}
+        data.update(fingerprint(name))
+        print(name, "done", flush=True)
+    OUT.parent.mkdir(exist_ok=True)
+    np.savez_compressed(OUT, **data)
