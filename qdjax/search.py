@@ -402,7 +402,9 @@ class Search:
 
     def explore_chunk(self, s: SearchState) -> SearchState:
         s = self._begin_explore(s)
-        s = jax.lax.fori_loop(0, self.scheduler.generations_per_chunk(self), lambda _, s: self._generation(s), s)
+        n = self.scheduler.generations_per_chunk(self)
+        # One generation needs no loop (a loop of one would keep XLA from fusing across it).
+        s = self._generation(s) if n == 1 else jax.lax.fori_loop(0, n, lambda _, s: self._generation(s), s)
         return self._end_explore(s)
 
     def set_exploit_phase(self, s: SearchState, phase) -> SearchState:
