@@ -1,22 +1,59 @@
 """Redundant arm (Loviken & Hemion), as used by SERENE/STAX, re-written in jax.numpy.
 
-This module owns the arm's kinematics, its integration, the rules that end an episode early and
-its rendering. A planar chain of 20 segments of length 0.05 is fixed at (0.5, 0.5) in the arena
-[0, 1)^2 (y up; rendered with row 0 at y = 1); the absolute angle of segment i is
-pi/2 + sum_{j<=i} q_j, so q = 0 points the arm straight up. It starts in the spiral
+This module owns the arm: its kinematics, its integration, the rules that end an episode early, its
+observation, its reward rule and its rendering. The defaults are what the authors' code does
+(GPaolo/SERENE environments/assets/gym_redarm/envs/arm_env.py, the ArmEnv that made the published
+figures; checked per genome against `shared/data/original_outcomes/redundant_arm.npz`); the reward
+rule is the thesis text's, the code's one a setting. Each departure of the code from the text, and
+qdjax's earlier choices, stay reachable as a field of the env (a string, checked in
+`__post_init__`):
+
+=================  ==============================================  ==================================
+field              default (the code's, except reward_rule)         other values
+=================  ==============================================  ==================================
+integration        "code": per sub-step q += w dt + a dt^2 / 2,     "euler": w += a dt; q += w dt
+                   w += a dt / 2 (half the acceleration reaches     (semi-implicit Euler, qdjax up
+                   the velocity: arm_env.py step)                   to b8ffdbd)
+speed_rule         "code": illegal when |ee' - ee| / 2 + w_19 > 1,  "ee_speed": illegal when
+                   ee, ee' the end effector before and after the    |ee' - ee| / dt > 1 (the end
+                   sub-step, w_19 the signed velocity of the last    effector faster than 1; the
+                   joint before it (arm_env.py isLegal, TEST 1);    text's "too fast", qdjax up to
+                   it practically never fires                       b8ffdbd)
+self_collision     "l1": |dx| + |dy| < 0.95 L for any two of the    "euclidean": |p_i - p_j| < 0.95 L
+                   21 points (adjacent ones included; they are      for |i - j| >= 2 (qdjax up to
+                   L apart, so never closer in L1: arm_env.py       b8ffdbd)
+                   TEST 3)
+observation        "angle": q / pi, unwrapped (arm_env.py           "wrapped": wrap(q) / pi in
+                   get_state: 2 (q / 2 pi + 1/2) - 1)               [-1, 1) (qdjax up to b8ffdbd)
+reward_rule        "end": paid for the final end-effector           "early_stop": the code's rule,
+                   position at every episode end, early or not      paid only when the episode ends
+                   (the thesis text, SPEC.md)                       on an illegal sub-step or at
+                                                                    step max_Steps = 250, which
+                                                                    the 100-step episodes of STAX's
+                                                                    loop never reach
+=================  ==============================================  ==================================
+
+The rest is common to every setting. A planar chain of 20 segments of length L = 0.05 is fixed at
+(0.5, 0.5) in the arena [0, 1)^2 (y up; rendered with row 0 at y = 1); the absolute angle of
+segment i is pi/2 + sum_{j<=i} q_j, so q = 0 points the arm straight up. It starts in the spiral
 q = linspace(4 pi/20, pi/20, 20) at rest (end effector (0.30647, 0.69174)); an action is a joint
-acceleration clipped to [-1, 1], integrated over 2 sub-steps of dt = 0.01 by semi-implicit Euler
-(qdot += a dt; q += qdot dt). A sub-step is illegal, and ends the episode with the arm in its last
-legal configuration at rest (`done` True, `t` counting the step that ended it), when the end
-effector moves faster than 1, any of the 21 joint points (base to end effector) leaves [0, 1)^2 or
-lies in one of the four walls (x, y, w, h) = (0.49, 0, 0.02, 0.2), (0.49, 0.8, 0.02, 0.2),
-(0, 0.49, 0.2, 0.02), (0.8, 0.49, 0.2, 0.02), or two joint points not adjacent along the chain are
-closer than 0.95 segment lengths (points two apart included: this bounds each of the joints
-1..19 to |q| < 2 acos(0.475) ~ 123 degrees). Episodes last 100 steps; the 20-5-5-20 network
-(genome 228) reads wrap(q)/pi. The reward areas (0.25, 0.25), (0.85, 0.85), (0.25, 0.90),
-radius 0.05, pay (R - d) / R for the final end-effector position whether the episode ended early
-or not (the original paid only on early ends, a quirk not kept); the ground-truth descriptor is
-the final end-effector position, in (0, 0)-(1, 1).
+acceleration clipped to [-1, 1] (the network's outputs already are; the code does not clip),
+integrated over 2 sub-steps of dt = 0.01. A sub-step is illegal, and ends the episode with the arm
+in its last legal configuration at rest (`done` True, `t` counting the step that ended it), when it
+breaks the speed rule, any of the 21 joint points (base to end effector) leaves [0, 1)^2 or lies
+strictly inside one of the four walls (x, y, w, h) = (0.49, 0, 0.02, 0.2), (0.49, 0.8, 0.02, 0.2),
+(0, 0.49, 0.2, 0.02), (0.8, 0.49, 0.2, 0.02) (x < p_x < x + w and y < p_y < y + h, as in the code;
+qdjax up to b8ffdbd counted the faces in, a difference of measure zero), or the self-collision rule
+fires. Either self-collision rule bounds each of the joints 1..19, through the points on either
+side of it (2 L cos(q_i / 2) apart): Euclidean |q_i| < 2 acos(0.475) ~ 123 degrees; L1 (never
+smaller than the Euclidean distance, so it fires less) between that, when those points lie along
+an axis, and 2 acos(0.475 / sqrt 2) ~ 141 degrees, along a diagonal. Episodes last 100 steps; the 20-5-5-20 network
+(genome 228) reads the observation. The reward areas (0.25, 0.25), (0.85, 0.85), (0.25, 0.90),
+radius 0.05, pay (R - d) / R in the first area containing the end effector; the ground-truth
+descriptor is the final end-effector position, in (0, 0)-(1, 1).
+
+Agreement with the authors' ArmEnv on the 1,000 genomes of redundant_arm.npz (the defaults):
+see tests/test_redundant_arm_original.py.
 """
 from __future__ import annotations
 
@@ -38,15 +75,24 @@ SEGMENT_LENGTH = 0.05
 BASE = (0.5, 0.5)
 DT = 0.01
 N_SUBSTEPS = 2
-MAX_EE_SPEED = 1.0
-SELF_COLLISION_FACTOR = 0.95  # two non-adjacent joint points closer than this x segment length collide
-#: Axis-aligned walls (x, y, w, h): a point p is inside when x <= p_x <= x + w and y <= p_y <= y + h.
+MAX_EE_SPEED = 1.0  # both speed rules' threshold (the code's max_update_speed)
+SELF_COLLISION_FACTOR = 0.95  # two joint points closer than this x segment length collide
+CODE_MAX_STEPS = 250  # the code's max_Steps: reward_rule "early_stop" also pays at this step
+#: Axis-aligned walls (x, y, w, h): a point p is inside when x < p_x < x + w and y < p_y < y + h.
 WALL_RECTS = np.array(
     [(0.49, 0.0, 0.02, 0.2), (0.49, 0.8, 0.02, 0.2), (0.0, 0.49, 0.2, 0.02), (0.8, 0.49, 0.2, 0.02)],
     np.float32,
 )
 #: Order of the verdicts of `violations`.
 RULES = ("speed", "arena", "wall", "self_collision")
+#: The settings (env fields) and their allowed values, the default first.
+CHOICES = {
+    "integration": ("code", "euler"),
+    "speed_rule": ("code", "ee_speed"),
+    "self_collision": ("l1", "euclidean"),
+    "observation": ("angle", "wrapped"),
+    "reward_rule": ("end", "early_stop"),
+}
 
 
 def start_angles() -> np.ndarray:
@@ -71,8 +117,13 @@ def rect_walls() -> Walls:
     return walls_from_segments(segments, half_widths)
 
 
-# Pairs (i, j) of the 21 joint points tested for self-collision: |i - j| >= 2, each pair once.
-_PAIR_MASK = np.triu(np.ones((N_JOINTS + 1, N_JOINTS + 1), bool), k=2)
+# Pairs (i, j) of the 21 joint points tested for self-collision, each pair once: "l1" tests every
+# pair (the code's loop over x-sorted points, which breaks once dx > 0.95 L, visits every pair
+# that can collide), "euclidean" those with |i - j| >= 2.
+_PAIR_MASKS = {
+    "l1": np.triu(np.ones((N_JOINTS + 1, N_JOINTS + 1), bool), k=1),
+    "euclidean": np.triu(np.ones((N_JOINTS + 1, N_JOINTS + 1), bool), k=2),
+}
 # Cumulative sums as products with constant triangular matrices: one small GEMM per batch under
 # vmap, several times faster on CPU than jnp.cumsum. _CUMSUM_ANGLES: (20,) -> (20,) sums
 # sum_{j<=i}; _CUMSUM_POINTS: (20,) segment offsets -> (21,) joint offsets, the base's 0 first.
@@ -93,24 +144,47 @@ def joint_xy(q):
     return x, y
 
 
-def violations_xy(x, y, ee_old):
-    """Which rules (RULES order) the configuration with joint points x, y (21,), reached in one
-    sub-step from an end effector at ee_old (2,), breaks: (4,) bool. (x and y apart, not (21, 2):
-    a minor axis of 2 vectorises badly on CPU.)
+def integrate(q, qdot, a, integration: str = "code"):
+    """One sub-step of dt from angles q and velocities qdot under accelerations a: (q', qdot')."""
+    if integration == "code":
+        return q + qdot * DT + a * (0.5 * DT * DT), qdot + a * (0.5 * DT)
+    if integration == "euler":
+        qdot_new = qdot + a * DT
+        return q + qdot_new * DT, qdot_new
+    raise ValueError(f"integration={integration!r}: must be one of {CHOICES['integration']}")
 
-    Only the 21 points are tested, as in the spec: a segment (0.05 long) can straddle a wall
+
+def violations_xy(x, y, ee_old, omega_last=0.0, speed_rule: str = "code", self_collision: str = "l1"):
+    """Which rules (RULES order) the configuration with joint points x, y (21,), reached in one
+    sub-step from an end effector at ee_old (2,) with the last joint turning at omega_last
+    (signed, before the sub-step), breaks: (4,) bool. (x and y apart, not (21, 2): a minor axis
+    of 2 vectorises badly on CPU.)
+
+    Only the 21 points are tested, as in the code: a segment (0.05 long) can straddle a wall
     (0.02 thick) with both ends outside it. Two non-adjacent segments that cross always have a
-    tested pair of end points within L / sqrt(2) < 0.95 L, so a crossed posture is caught (one
-    passed through between two sub-steps is not)."""
+    tested pair of end points within L / sqrt(2) < 0.95 L (Euclidean; within L in L1, which can
+    miss a crossing), so a crossed posture is mostly caught (one passed through between two
+    sub-steps is not)."""
     dx, dy = x[-1] - ee_old[0], y[-1] - ee_old[1]
-    speed = dx * dx + dy * dy > (MAX_EE_SPEED * DT) ** 2
+    if speed_rule == "code":
+        speed = jnp.sqrt(dx * dx + dy * dy) / N_SUBSTEPS + omega_last > MAX_EE_SPEED
+    elif speed_rule == "ee_speed":
+        speed = dx * dx + dy * dy > (MAX_EE_SPEED * DT) ** 2
+    else:
+        raise ValueError(f"speed_rule={speed_rule!r}: must be one of {CHOICES['speed_rule']}")
     arena = jnp.any((x < 0.0) | (x >= 1.0) | (y < 0.0) | (y >= 1.0))
     r = WALL_RECTS
     xc, yc = x[:, None], y[:, None]
-    wall = jnp.any((xc >= r[:, 0]) & (xc <= r[:, 0] + r[:, 2]) & (yc >= r[:, 1]) & (yc <= r[:, 1] + r[:, 3]))
-    d2 = (x[:, None] - x[None, :]) ** 2 + (y[:, None] - y[None, :]) ** 2
-    self_collision = jnp.any(_PAIR_MASK & (d2 < (SELF_COLLISION_FACTOR * SEGMENT_LENGTH) ** 2))
-    return jnp.stack([speed, arena, wall, self_collision])
+    wall = jnp.any((xc > r[:, 0]) & (xc < r[:, 0] + r[:, 2]) & (yc > r[:, 1]) & (yc < r[:, 1] + r[:, 3]))
+    ddx, ddy = x[:, None] - x[None, :], y[:, None] - y[None, :]
+    if self_collision == "l1":
+        close = jnp.abs(ddx) + jnp.abs(ddy) < SELF_COLLISION_FACTOR * SEGMENT_LENGTH
+    elif self_collision == "euclidean":
+        close = ddx * ddx + ddy * ddy < (SELF_COLLISION_FACTOR * SEGMENT_LENGTH) ** 2
+    else:
+        raise ValueError(f"self_collision={self_collision!r}: must be one of {CHOICES['self_collision']}")
+    self_collision_hit = jnp.any(_PAIR_MASKS[self_collision] & close)
+    return jnp.stack([speed, arena, wall, self_collision_hit])
 
 
 @flax.struct.dataclass
@@ -126,6 +200,12 @@ class ArmState:
 class RedundantArm:
     name: ClassVar[str] = "redundant_arm"
     episode_length: int = 100
+    #: See the module docstring (and CHOICES) for what each value does.
+    integration: str = "code"
+    speed_rule: str = "code"
+    self_collision: str = "l1"
+    observation: str = "angle"
+    reward_rule: str = "end"
 
     n_joints: ClassVar[int] = N_JOINTS
     segment_length: ClassVar[float] = SEGMENT_LENGTH
@@ -134,6 +214,7 @@ class RedundantArm:
     n_substeps: ClassVar[int] = N_SUBSTEPS
     max_ee_speed: ClassVar[float] = MAX_EE_SPEED
     self_collision_distance: ClassVar[float] = SELF_COLLISION_FACTOR * SEGMENT_LENGTH
+    code_max_steps: ClassVar[int] = CODE_MAX_STEPS
     wall_rects: ClassVar[np.ndarray] = WALL_RECTS
     controller: ClassVar[MLPController] = MLPController((N_JOINTS, 5, 5, N_JOINTS))
     descriptor_low: ClassVar[tuple[float, float]] = (0.0, 0.0)
@@ -150,6 +231,12 @@ class RedundantArm:
     def __post_init__(self):
         if int(self.episode_length) < 1:
             raise ValueError(f"episode_length={self.episode_length}: must be >= 1")
+        for field, allowed in CHOICES.items():
+            value = getattr(self, field)
+            if not isinstance(value, str) or value not in allowed:
+                raise ValueError(
+                    f"RedundantArm.{field}={value!r}: must be one of {', '.join(repr(c) for c in allowed)}"
+                )
         object.__setattr__(self, "walls", rect_walls())
         object.__setattr__(self, "_background", self.background_image(64))
         object.__setattr__(self, "_grid", render2d.pixel_centers((0.0, 0.0), (1.0, 1.0), 64, y_down=False))
@@ -168,10 +255,13 @@ class RedundantArm:
         """The 21 joint points (..., 21, 2), base first, end effector last."""
         return jnp.stack(joint_xy(q), axis=-1)
 
-    def violations(self, points, ee_old):
+    def violations(self, points, ee_old, omega_last=0.0):
         """Which rules (RULES order) joint points (21, 2) break, reached in one sub-step from an end
-        effector at ee_old: (4,) bool."""
-        return violations_xy(points[:, 0], points[:, 1], jnp.asarray(ee_old))
+        effector at ee_old with the last joint turning at omega_last (before the sub-step; only
+        speed_rule "code" reads it): (4,) bool, under this env's speed and self-collision rules."""
+        return violations_xy(
+            points[:, 0], points[:, 1], jnp.asarray(ee_old), omega_last, self.speed_rule, self.self_collision
+        )
 
     def make_state(self, q, qdot=None) -> ArmState:
         """A running state at angles q (velocities qdot, default 0)."""
@@ -192,10 +282,9 @@ class RedundantArm:
         q, qdot, ee = state.q, state.qdot, state.ee
         running = ~state.done
         for _ in range(N_SUBSTEPS):
-            qdot_new = qdot + a * DT
-            q_new = q + qdot_new * DT
+            q_new, qdot_new = integrate(q, qdot, a, self.integration)
             x, y = joint_xy(q_new)
-            legal = ~jnp.any(violations_xy(x, y, ee))
+            legal = ~jnp.any(violations_xy(x, y, ee, qdot[-1], self.speed_rule, self.self_collision))
             take = running & legal
             stop = running & ~legal
             q = jnp.where(take, q_new, q)
@@ -205,7 +294,8 @@ class RedundantArm:
         return ArmState(q, qdot, ee, state.done | ~running, state.t + (~state.done).astype(jnp.int32))
 
     def observe(self, state: ArmState):
-        return wrap_angle(state.q) / jnp.pi
+        q = wrap_angle(state.q) if self.observation == "wrapped" else state.q
+        return q / jnp.pi
 
     def done(self, state: ArmState):
         return state.done
@@ -214,7 +304,13 @@ class RedundantArm:
         return state.ee
 
     def reward(self, state: ArmState):
-        return area_reward(state.ee, self.reward_centers, self.reward_radii)
+        """(reward, area) for the end effector; under reward_rule "early_stop" (0, -1) unless the
+        episode ended on an illegal sub-step or has run the code's max_Steps."""
+        reward, area = area_reward(state.ee, self.reward_centers, self.reward_radii)
+        if self.reward_rule == "early_stop":
+            paid = state.done | (state.t >= CODE_MAX_STEPS)
+            reward, area = jnp.where(paid, reward, 0.0), jnp.where(paid, area, -1)
+        return reward, area
 
     def render_state(self, state: ArmState):
         return self.joint_points(state.q).reshape(-1)

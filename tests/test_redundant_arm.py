@@ -1,8 +1,11 @@
-"""Tests of RedundantArm (envs/redundant_arm.py) against references written here: a float64 numpy
-model (forward kinematics by a loop over segments, the four early-stop rules, semi-implicit Euler,
-the 20-5-5-20 network), hand formulas, and configurations built by hand (arcs of constant
-curvature, folds, a closing circle) whose verdicts the numpy model confirms before the env is
-asked."""
+"""Tests of RedundantArm (envs/redundant_arm.py) under its qdjax settings up to b8ffdbd, which stay
+reachable (LEGACY: integration "euler", speed_rule "ee_speed", self_collision "euclidean",
+observation "wrapped"), and of what every setting shares (kinematics, arena and wall rules, the
+reward areas, rollouts, rendering), against references written here: a float64 numpy model
+(forward kinematics by a loop over segments, the four early-stop rules, semi-implicit Euler, the
+20-5-5-20 network), hand formulas, and configurations built by hand (arcs of constant curvature,
+folds, a closing circle) whose verdicts the numpy model confirms before the env is asked. The
+defaults (the authors' code) are tested in test_redundant_arm_original.py."""
 from __future__ import annotations
 
 import math
@@ -27,6 +30,7 @@ FOLD_LIMIT = 2 * math.acos(0.475)  # |q_i| beyond which points i-1 and i+1 are c
 T = 100
 K = 100
 IDX = np.array(sample_indices(T, K))  # sample j is the state after IDX[j] + 1 steps
+LEGACY = dict(integration="euler", speed_rule="ee_speed", self_collision="euclidean", observation="wrapped")
 
 
 # --------------------------------------------------------------------------------------------
@@ -49,7 +53,7 @@ def ref_rules(pts, ee_old) -> set[str]:
         fired.add("speed")
     if any(not (0.0 <= x < 1.0 and 0.0 <= y < 1.0) for x, y in pts):
         fired.add("arena")
-    if any(wx <= x <= wx + w and wy <= y <= wy + h for x, y in pts for wx, wy, w, h in WALLS):
+    if any(wx < x < wx + w and wy < y < wy + h for x, y in pts for wx, wy, w, h in WALLS):
         fired.add("wall")
     if any(np.linalg.norm(pts[i] - pts[j]) < MIN_GAP for i in range(21) for j in range(i + 2, 21)):
         fired.add("self_collision")
@@ -148,7 +152,7 @@ def bisect(f, lo, hi, iters=60):
 
 @pytest.fixture(scope="module")
 def env():
-    return RedundantArm()
+    return RedundantArm(**LEGACY)
 
 
 @pytest.fixture(scope="module")
@@ -370,7 +374,7 @@ def test_wall_rule(env, step, violations, wall):
     wx, wy, w, h = WALLS[wall]
     for d, inside in [(0.0, True), (0.02, True), (-0.02, True), (0.03, False), (-0.03, False)]:
         pts = fk(arc(0.2, q0 + d))
-        assert (wx <= pts[-1, 0] <= wx + w and wy <= pts[-1, 1] <= wy + h) == inside
+        assert (wx < pts[-1, 0] < wx + w and wy < pts[-1, 1] < wy + h) == inside
         exp = {"wall"} if inside else set()
         assert ref_rules(pts, pts[-1]) == exp
         assert _verdict(env, violations, arc(0.2, q0 + d)) == exp
@@ -537,7 +541,7 @@ def test_descriptors_in_unit_square(env, rollouts):
     pts = rollouts.render_states.reshape(-1, 21, 2).astype(np.float64)
     assert (pts >= 0).all() and (pts < 1).all()
     for wx, wy, w, h in WALLS:
-        assert not ((pts[..., 0] >= wx) & (pts[..., 0] <= wx + w) & (pts[..., 1] >= wy) & (pts[..., 1] <= wy + h)).any()
+        assert not ((pts[..., 0] > wx) & (pts[..., 0] < wx + w) & (pts[..., 1] > wy) & (pts[..., 1] < wy + h)).any()
     assert np.ptp(rollouts.descriptor, axis=0).min() > 0.2  # they spread out
 
 
