@@ -3,35 +3,33 @@
 This module owns the arm: its kinematics, its integration, the rules that end an episode early, its
 observation, its reward rule and its rendering. The defaults are what the authors' code does
 (GPaolo/SERENE environments/assets/gym_redarm/envs/arm_env.py, the ArmEnv that made the published
-figures; checked per genome against `shared/data/original_outcomes/redundant_arm.npz`); the reward
-rule is the thesis text's, the code's one a setting. Each departure of the code from the text, and
-qdjax's earlier choices, stay reachable as a field of the env (a string, checked in
-`__post_init__`):
+figures), except the reward rule, which is the thesis text's. The thesis says only that a policy
+runs 100 steps "or until the arm collides either with the wall or itself" and that the reward is
+given if the end effector reaches an area; the rest is the code's. The other rules (the code's
+reward rule, and qdjax's own choices up to b8ffdbd) stay reachable as fields of the env, strings
+checked in `__post_init__` (CHOICES lists them, the default first):
 
-=================  ==============================================  ==================================
-field              default (the code's, except reward_rule)         other values
-=================  ==============================================  ==================================
-integration        "code": per sub-step q += w dt + a dt^2 / 2,     "euler": w += a dt; q += w dt
-                   w += a dt / 2 (half the acceleration reaches     (semi-implicit Euler, qdjax up
-                   the velocity: arm_env.py step)                   to b8ffdbd)
-speed_rule         "code": illegal when |ee' - ee| / 2 + w_19 > 1,  "ee_speed": illegal when
-                   ee, ee' the end effector before and after the    |ee' - ee| / dt > 1 (the end
-                   sub-step, w_19 the signed velocity of the last    effector faster than 1; the
-                   joint before it (arm_env.py isLegal, TEST 1);    text's "too fast", qdjax up to
-                   it practically never fires                       b8ffdbd)
-self_collision     "l1": |dx| + |dy| < 0.95 L for any two of the    "euclidean": |p_i - p_j| < 0.95 L
-                   21 points (adjacent ones included; they are      for |i - j| >= 2 (qdjax up to
-                   L apart, so never closer in L1: arm_env.py       b8ffdbd)
-                   TEST 3)
-observation        "angle": q / pi, unwrapped (arm_env.py           "wrapped": wrap(q) / pi in
-                   get_state: 2 (q / 2 pi + 1/2) - 1)               [-1, 1) (qdjax up to b8ffdbd)
-reward_rule        "end": paid for the final end-effector           "early_stop": the code's rule,
-                   position at every episode end, early or not      paid only when the episode ends
-                   (the thesis text, SPEC.md)                       on an illegal sub-step or at
-                                                                    step max_Steps = 250, which
-                                                                    the 100-step episodes of STAX's
-                                                                    loop never reach
-=================  ==============================================  ==================================
+- `integration`: "code" (default), per sub-step q += w dt + a dt^2 / 2, w += a dt / 2 (arm_env.py
+  step: angle_next = a/2 dt^2 + w dt + q, w = (angle_next - q) / dt, so half the acceleration
+  reaches the velocity); "euler", semi-implicit Euler w += a dt, q += w dt (qdjax up to b8ffdbd).
+- `speed_rule`: "code" (default), a sub-step is illegal when |ee' - ee| / 2 + w_19 > 1, ee and ee'
+  the end effector before and after it, w_19 the signed velocity of the last joint before it
+  (arm_env.py isLegal, TEST 1: the norm over update_steps = 2, plus joint_speeds[-1]). |w_19|
+  grows by at most dt / 2 a sub-step, so it stays within 0.995 over the 200 sub-steps of an
+  episode: the rule fires only for a last joint pushed at nearly +1 throughout and a fast end
+  effector, practically never. "ee_speed", illegal when |ee' - ee| / dt > 1, the end effector faster
+  than 1 (qdjax up to b8ffdbd; no speed rule is in the text).
+- `self_collision`: "l1" (default), |dx| + |dy| < 0.95 L for any two of the 21 joint points
+  (arm_env.py TEST 3: its loop over the points sorted by x, which stops once dx > 0.95 L, visits
+  every pair that can collide; adjacent points are included, but they are L apart and an L1
+  distance is never below the Euclidean one, so they never collide); "euclidean",
+  |p_i - p_j| < 0.95 L over the pairs |i - j| >= 2 (qdjax up to b8ffdbd).
+- `observation`: "angle" (default), q / pi unwrapped (arm_env.py get_state: 2 (q / 2 pi + 1/2) - 1);
+  "wrapped", wrap(q) / pi in [-1, 1) (qdjax up to b8ffdbd).
+- `reward_rule`: "end" (default, the text and SPEC.md), paid for the final end-effector position at
+  every episode end, early or not; "early_stop", the code's, paid only when the episode ends on an
+  illegal sub-step or at the code's max_Steps = 250 (`done = stopped or ts >= max_Steps`; reward
+  only if done), which the 100-step episodes of STAX's loop never reach.
 
 The rest is common to every setting. A planar chain of 20 segments of length L = 0.05 is fixed at
 (0.5, 0.5) in the arena [0, 1)^2 (y up; rendered with row 0 at y = 1); the absolute angle of
@@ -43,17 +41,18 @@ in its last legal configuration at rest (`done` True, `t` counting the step that
 breaks the speed rule, any of the 21 joint points (base to end effector) leaves [0, 1)^2 or lies
 strictly inside one of the four walls (x, y, w, h) = (0.49, 0, 0.02, 0.2), (0.49, 0.8, 0.02, 0.2),
 (0, 0.49, 0.2, 0.02), (0.8, 0.49, 0.2, 0.02) (x < p_x < x + w and y < p_y < y + h, as in the code;
-qdjax up to b8ffdbd counted the faces in, a difference of measure zero), or the self-collision rule
-fires. Either self-collision rule bounds each of the joints 1..19, through the points on either
-side of it (2 L cos(q_i / 2) apart): Euclidean |q_i| < 2 acos(0.475) ~ 123 degrees; L1 (never
-smaller than the Euclidean distance, so it fires less) between that, when those points lie along
-an axis, and 2 acos(0.475 / sqrt 2) ~ 141 degrees, along a diagonal. Episodes last 100 steps; the 20-5-5-20 network
-(genome 228) reads the observation. The reward areas (0.25, 0.25), (0.85, 0.85), (0.25, 0.90),
-radius 0.05, pay (R - d) / R in the first area containing the end effector; the ground-truth
-descriptor is the final end-effector position, in (0, 0)-(1, 1).
+qdjax up to b8ffdbd counted the faces in, a difference of measure zero, not kept), or the
+self-collision rule fires. Either self-collision rule bounds each of the joints 1..19, through the
+points on either side of it (2 L cos(q_i / 2) apart): Euclidean |q_i| < 2 acos(0.475) ~ 123
+degrees; L1 (which fires less) between that, when those two points lie along an axis, and
+2 acos(0.475 / sqrt 2) ~ 141 degrees, along a diagonal. Episodes last 100 steps; the 20-5-5-20
+network (genome 228) reads the observation. The reward areas (0.25, 0.25), (0.85, 0.85),
+(0.25, 0.90), radius 0.05, pay (R - d) / R in the first area containing the end effector; the
+ground-truth descriptor is the final end-effector position, in (0, 0)-(1, 1).
 
-Agreement with the authors' ArmEnv on the 1,000 genomes of redundant_arm.npz (the defaults):
-see tests/test_redundant_arm_original.py.
+With the defaults, the 1,000 random genomes of shared/data/original_outcomes/redundant_arm.npz end
+as in the authors' ArmEnv: the same steps, early flag and rule for every genome, final positions
+within 1.5e-6 (tests/test_redundant_arm_original.py).
 """
 from __future__ import annotations
 
