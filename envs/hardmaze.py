@@ -1,11 +1,25 @@
-"""HardMaze: Lehman & Stanley's hard maze in fastsim, re-written in jax.numpy.
+"""HardMaze: Lehman & Stanley's hard maze in fastsim (the authors' gym_fastsim SimpleNavEnv on
+LS_maze_hard.xml), re-written in jax.numpy.
 
-A 600x600 world (y down) whose walls are thick segments fitted to the original `maze_hard.pbm`
-(200x200 px, 3 units per pixel); the fitted map matches the bitmap with IoU 0.98 (tested). The
-robot (radius 10) starts at (60, 450) heading 45 degrees and is driven by a 5-5-5-2 network
-(genome 63) reading 3 lasers (+45, 0, -45 degrees, range 100) and 2 bumpers. Each episode lasts
-2000 steps; the reward areas at (60, 60) and (100, 200), radius 50, pay (R - d) / R at the final
-step only. The ground-truth descriptor is the final position / 600.
+This module owns the maze (its walls as data, the start, the reward areas, the frame) and the
+env's settings; the robot's physics and senses are envs/fastsim.py's. A 600x600 world (y down)
+whose walls are thick segments fitted to the original `maze_hard.pbm` (200x200 px, 3 units per
+pixel; IoU 0.978, 118 of 40,000 pixels differ, mostly where two walls meet; tested). The robot
+(radius 10) starts at (60, 450) heading 45 degrees (the XML's theta, which fastsim's Settings
+reads in degrees) and is driven by a 5-5-5-2 network (genome 63) reading 3 lasers (+45, 0, -45
+degrees, range 100, a miss reads 100) and 2 bumpers. Each episode lasts 2000 steps; the reward
+areas at (60, 60) and (100, 200), radius 50, pay (R - d) / R at the final step only. The
+ground-truth descriptor is the final position / 600.
+
+World model. By default the code's: libfastsim's pixel collision (a 3-px disk around the robot's
+pixel) and pixel lasers on the 200x200 rasterisation of the fitted walls (`collision="pixel"`,
+`lasers="pixel"`). On the 1,000 random genomes the authors' env rolled out
+(../shared/data/original_outcomes), 94.6 % of final positions lie within one 50x50 grid cell of
+theirs (energy distance 1.5e-5; the original bitmap itself would give 96.4 %). The exact
+geometry of the fitted walls (`collision="disk"`, `lasers="exact"`, the earlier model) gives
+78.3 % (energy distance 1.8e-4) and is about twice as fast on CPU. Frames draw the robot as the
+code does, a 2-px disk of its 200-px frame (`render_robot_radius` 6 world units; 15 was drawn
+larger to stay visible at 64x64).
 """
 from __future__ import annotations
 
@@ -20,7 +34,7 @@ import numpy as np
 from envs import fastsim, render2d
 from envs.base import area_reward
 from envs.controllers import MLPController
-from envs.geometry import Walls, border_walls, walls_from_segments
+from envs.geometry import Walls, border_walls, rasterize, walls_from_segments
 
 WORLD_SIZE = 600.0
 BORDER = 9.0  # the bitmap's 3-px frame
@@ -40,6 +54,10 @@ MAZE_WALLS = np.array(
 )
 
 
+#: The named settings of HardMaze and their choices; the first is the default (the code's).
+CHOICES = {"collision": ("pixel", "disk"), "lasers": ("pixel", "exact")}
+
+
 def maze_walls() -> Walls:
     return border_walls(WORLD_SIZE, BORDER) + walls_from_segments(MAZE_WALLS[:, :4], MAZE_WALLS[:, 4])
 
@@ -56,6 +74,16 @@ class HardMaze:
     name: ClassVar[str] = "hardmaze"
     episode_length: int = 2000
     start: tuple[float, float, float] = (60.0, 450.0, 45.0)  # x, y, heading in degrees
+    #: `pixel`: libfastsim's collision test on the 200x200 rasterisation of the fitted walls (a
+    #: disk of round(10 / 3) = 3 pixels around the robot's pixel; bumpers from the touching
+    #: pixels). `disk`: the exact radius-10 disk against the fitted walls.
+    collision: str = "pixel"
+    #: `pixel`: libfastsim's lasers, pixel lines on the same rasterisation reading the distance
+    #: to the hit pixel's centre. `exact`: exact rays against the fitted walls.
+    lasers: str = "pixel"
+    #: The robot's radius in frames, in world units: 6 is the code's 2-px disk of its 200-px
+    #: frame (x 3 units per px); 15 was drawn larger so that it stays visible at 64x64.
+    render_robot_radius: float = 6.0
 
     robot: ClassVar[fastsim.Robot] = fastsim.Robot()
     controller: ClassVar[MLPController] = MLPController((5, 5, 5, 2))
@@ -65,17 +93,21 @@ class HardMaze:
     reward_radii: ClassVar[np.ndarray] = np.array([50.0, 50.0], np.float32)
     render_state_size: ClassVar[int] = 2
     can_terminate: ClassVar[bool] = False
-    # Measured on an H100 (README): an NS generation of 200 takes 18.5 ms unrolled 4x, 28.5 ms not.
+    # Measured on an H100 (README) with the geometric world model: an NS generation of 200 takes
+    # 18.5 ms unrolled 4x, 28.5 ms not.
     accelerator_unroll: ClassVar[int] = 4
     y_down: ClassVar[bool] = True  # image rows grow with the descriptor's y
     world_size: ClassVar[float] = WORLD_SIZE
-    #: Drawn larger than the body (radius 10 = one pixel at 64x64) so that it stays visible.
-    render_robot_radius: ClassVar[float] = 15.0
 
     def __post_init__(self):
         if int(self.episode_length) < 1:
             raise ValueError(f"episode_length={self.episode_length}: must be >= 1")
+        fastsim.check_choices(self, CHOICES)
+        if not float(self.render_robot_radius) > 0:
+            raise ValueError(f"HardMaze.render_robot_radius={self.render_robot_radius!r}: must be > 0")
         object.__setattr__(self, "walls", maze_walls())
+        pixels = fastsim.PixelWorld(rasterize(self.walls, 200, WORLD_SIZE) >= 0.5, WORLD_SIZE, self.robot)
+        object.__setattr__(self, "pixels", pixels)
         object.__setattr__(self, "_background", self.background_image(64))
         object.__setattr__(self, "_grid", render2d.pixel_centers((0.0, 0.0), (WORLD_SIZE, WORLD_SIZE)))
 
@@ -84,14 +116,20 @@ class HardMaze:
         disks = [(tuple(c), float(r), render2d.RED) for c, r in zip(self.reward_centers, self.reward_radii)]
         return render2d.static_background(self.walls, WORLD_SIZE, disks, size=size, supersample=4 if size <= 128 else 2)
 
+    def _lasers(self, pose):
+        if self.lasers == "pixel":
+            return fastsim.pixel_lasers(self.robot, self.pixels, pose)
+        return fastsim.lasers(self.robot, self.walls, pose)
+
     def reset(self) -> MazeState:
         x, y, heading = self.start
         pose = fastsim.Pose(jnp.float32(x), jnp.float32(y), jnp.deg2rad(jnp.float32(heading)))
-        return MazeState(pose, fastsim.lasers(self.robot, self.walls, pose), jnp.zeros(2, jnp.float32))
+        return MazeState(pose, self._lasers(pose), jnp.zeros(2, jnp.float32))
 
     def step(self, state: MazeState, action, t=None) -> MazeState:
-        pose, bumpers = fastsim.move(self.robot, self.walls, state.pose, action)
-        return MazeState(pose, fastsim.lasers(self.robot, self.walls, pose), bumpers)
+        pixels = self.pixels if self.collision == "pixel" else None
+        pose, bumpers = fastsim.move(self.robot, self.walls, state.pose, action, pixels)
+        return MazeState(pose, self._lasers(pose), bumpers)
 
     def observe(self, state: MazeState):
         return jnp.concatenate([state.lasers, state.bumpers])

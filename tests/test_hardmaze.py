@@ -1,5 +1,10 @@
 """Tests of HardMaze (envs/hardmaze.py, envs/fastsim.py, envs/controllers.py) against references
-computed by hand from the spec, brute-force numpy over the wall list, and the maze bitmap."""
+computed by hand from the spec, brute-force numpy over the wall list, and the maze bitmap.
+
+This module runs the geometric settings (collision `disk`, lasers `exact`, the 15-unit robot in
+frames): the rules shared by both settings (drive, reset, reward, descriptor, controller) are
+tested here too. The default pixel world of libfastsim, and the match with the authors' rollouts,
+are tested in tests/test_hardmaze_pixels.py."""
 from __future__ import annotations
 
 import math
@@ -19,9 +24,12 @@ INNER_LO, INNER_HI = 9.0, 591.0  # inner faces of the outer border
 T = 300  # short horizon for the rollouts
 
 
+LEGACY = dict(collision="disk", lasers="exact", render_robot_radius=15.0)
+
+
 @pytest.fixture(scope="module")
 def env():
-    return make_env("hardmaze", episode_length=T)
+    return make_env("hardmaze", episode_length=T, **LEGACY)
 
 
 @pytest.fixture(scope="module")
