@@ -1,6 +1,11 @@
 """Tests of CollectBall (envs/collectball.py, fastsim.light_sensors) against references computed by
 hand from the spec, scripted policies driving the robot through `step`, brute-force numpy checks
-of the ball bookkeeping, and the arena bitmap."""
+of the ball bookkeeping, and the arena bitmap.
+
+This module runs the settings that are not the code's (distance-valued light sensors in the
+symmetric order, the 45-degree heading, the nearest-ball grab at the new position, the exact disk
+and rays); the bookkeeping invariants hold under both. The defaults (the authors' code) are tested
+in tests/test_collectball_code.py."""
 from __future__ import annotations
 
 import math
@@ -24,9 +29,13 @@ INNER_LO, INNER_HI = 15.0, 585.0  # inner faces of the 5-px frame
 R2 = math.sqrt(2.0)
 
 
+LEGACY = dict(light_sensors="distance", light_order="symmetric", heading_units="degrees", grab_rule="nearest",
+              collision="disk", lasers="exact")
+
+
 @pytest.fixture(scope="module")
 def env():
-    return CollectBall(episode_length=T)
+    return CollectBall(episode_length=T, **LEGACY)
 
 
 @pytest.fixture(scope="module")
