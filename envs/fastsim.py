@@ -165,21 +165,29 @@ def light_activated(walls: Walls, pose: Pose, target_x, target_y, target_on, ang
     """libfastsim's `LightSensor::update` read through `get_activated`: for each sensor (axis at
     a relative angle in degrees, the order of `angles_deg`) 1.0 if some target (M,) that is on
     lies strictly inside the aperture, normalize(atan2(dy, dx) - theta) in
-    (normalize(axis - aperture / 2), normalize(axis + aperture / 2)), and in line of sight (no
-    wall crosses the segment from the robot's centre to it), else 0.0. There is no range limit;
-    a target at the centre itself has bearing atan2(0, 0) = 0."""
+    (lo, hi) = (normalize(axis - aperture / 2), normalize(axis + aperture / 2)), and in line of
+    sight (no wall crosses the segment from the robot's centre to it), else 0.0. There is no
+    range limit. A target at the centre itself has bearing atan2(0, 0) = 0; an aperture whose
+    bounds wrap (lo >= hi) sees nothing, as in libfastsim. The bearing test compares the cosine
+    of the angle to the interval's middle with cos((hi - lo) / 2), which needs no atan2."""
     x = jnp.broadcast_to(pose.x, jnp.shape(target_x))
     y = jnp.broadcast_to(pose.y, jnp.shape(target_x))
     dx, dy = target_x - x, target_y - y
     d = jnp.sqrt(dx * dx + dy * dy)
     inv = 1.0 / jnp.maximum(d, 1e-6)
     visible = target_on & (ray_distance(walls, x, y, dx * inv, dy * inv, d) >= d)
-    bearing = normalize_angle(jnp.arctan2(dy, dx) - pose.theta)
+    centre = d == 0
+    ux, uy, d = jnp.where(centre, 1.0, dx), jnp.where(centre, 0.0, dy), jnp.where(centre, 1.0, d)
     readings = []
     for angle in angles_deg:
         lo = math.remainder(math.radians(angle - aperture_deg / 2), 2 * math.pi)
         hi = math.remainder(math.radians(angle + aperture_deg / 2), 2 * math.pi)
-        readings.append(jnp.any(visible & (bearing > lo) & (bearing < hi)))
+        if lo >= hi:
+            readings.append(jnp.zeros((), bool))
+            continue
+        a = pose.theta + (lo + hi) / 2
+        inside = ux * jnp.cos(a) + uy * jnp.sin(a) > d * math.cos((hi - lo) / 2)
+        readings.append(jnp.any(visible & inside))
     return jnp.stack(readings).astype(jnp.float32)
 
 

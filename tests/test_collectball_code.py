@@ -21,7 +21,7 @@ import pytest
 from conftest import shared_file
 from envs import evaluate, fastsim, make_env
 from envs.collectball import COLLECTED, HELD, ON_FLOOR, BallState, CollectBall
-from envs.geometry import read_pbm
+from envs.geometry import read_pbm, walls_from_segments
 from test_collectball import BALLS, BASKET, Script, _pursuit_rollouts
 
 STILL_OFF = np.array([0.0, 0.0, -1.0], np.float32)
@@ -158,6 +158,40 @@ def test_basket_sensors_in_code_order(env, step, heading, basket_lights):
     obs = np.asarray(env.observe(s))
     np.testing.assert_array_equal(obs[7:9], basket_lights)
     np.testing.assert_array_equal(obs[5:7], [0, 0])
+
+
+def _libfastsim_light(x, y, theta, targets, axis_deg, aperture_deg=50.0):
+    """LightSensor::update's activation, transliterated (float64, no walls)."""
+    def norm(a):
+        while a > math.pi:
+            a -= 2 * math.pi
+        while a < -math.pi:
+            a += 2 * math.pi
+        return a
+    lo, hi = norm(math.radians(axis_deg - aperture_deg / 2)), norm(math.radians(axis_deg + aperture_deg / 2))
+    return float(any(lo < norm(math.atan2(ty - y, tx - x) - theta) < hi for tx, ty in targets))
+
+
+def test_light_activated_matches_libfastsim():
+    """Random poses and targets in the open (one wall far away), including targets at the robot's
+    centre (bearing atan2(0, 0) = 0) and axes whose aperture wraps past +-180 (never active)."""
+    walls = walls_from_segments([(5000.0, 5000.0, 5010.0, 5000.0)], 1.0)
+    rng = np.random.default_rng(4)
+    n, m = 400, 3
+    pose = rng.uniform([0, 0, -math.pi], [600, 600, math.pi], size=(n, 3))
+    tgt = rng.uniform(0, 600, size=(n, m, 2))
+    tgt[::5, 0] = pose[::5, :2]  # one target at the centre in a fifth of the cases
+    axes = (-20.0, 20.0, 170.0, -100.0)
+    f = jax.jit(jax.vmap(lambda p, t: fastsim.light_activated(walls, fastsim.Pose(p[0], p[1], p[2]), t[:, 0], t[:, 1],
+                                                              jnp.ones(m, bool), axes)))
+    got = np.asarray(f(jnp.asarray(pose, jnp.float32), jnp.asarray(tgt, jnp.float32)))
+    pose32, tgt32 = pose.astype(np.float32).astype(float), tgt.astype(np.float32).astype(float)
+    exp = np.array([[_libfastsim_light(*p, t, a) for a in axes] for p, t in zip(pose32, tgt32)])
+    assert exp[:, :2].mean() > 0.2 and not exp[:, 2].any()  # varied; the 170 axis wraps: never
+    mismatch = np.argwhere(got != exp)
+    assert len(mismatch) == 0, mismatch
+    centre = exp[::5, :2]
+    np.testing.assert_array_equal(got[::5, :2], centre)
 
 
 def test_line_of_sight(env, step):
