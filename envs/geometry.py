@@ -4,7 +4,9 @@ Walls are oriented rectangles ("thick segments") held as one struct of arrays wi
 axis, so each query is a few vectorised jnp operations over all walls at once: the distance from
 a point to each wall (collisions) and the first hit of a ray (lasers). (Unrolling the wall loop
 at trace time fuses better on CPU but made XLA:GPU compile the rollout for minutes.) A numpy
-rasteriser serves the renderers, the plots and the tests that compare a map with its bitmap.
+rasteriser serves the renderers, the plots, the tests that compare a map with its bitmap, and the
+fastsim environments, whose default world model is libfastsim's pixel map of these walls
+(envs/fastsim.py, `PixelWorld`).
 """
 from __future__ import annotations
 
