@@ -29,7 +29,8 @@ BILLIARD_TABLE = table.TableParams(
     ball_restitution=0.7,
     linear_damping=1.0,
     angular_damping=1.0,
-    joint_limits=(0.5 * math.pi, None),
+    joint_limits=(0.4 * math.pi, 0.9 * math.pi),
+    motor_torques=(1e5, 1e4),
 )
 
 

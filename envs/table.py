@@ -26,14 +26,23 @@ import numpy as np
 from envs import render2d
 
 VELOCITY_THRESHOLD = 1.0  # Box2D's b2_velocityThreshold: slower impacts are inelastic
+POLYGON_RADIUS = 0.01  # Box2D's b2_polygonRadius: the skin of every polygon
+
+#: (restitution, friction) of the walls' material.
+WALL_MATERIALS = {"default_fixture": (0.0, 0.2), "wall_constants": (0.95, 0.9)}
+#: Start of link 1's box along the link, from the elbow.
+LINK_GEOMETRIES = {"box2d": -0.1, "segment": 0.0}
+SKINS = {"box2d": POLYGON_RADIUS, "none": 0.0}
 
 
 @dataclasses.dataclass(frozen=True)
 class TableParams:
     half_size: float = 1.5
     wall_thickness: float = 0.1
-    wall_restitution: float = 0.95
-    wall_friction: float = 0.9
+    #: "default_fixture": the authors' walls are built with pybox2d's default fixture (friction
+    #: 0.2, restitution 0; their WALL_* constants are never used). "wall_constants": the
+    #: WALL_ELASTICITY 0.95 / WALL_FRICTION 0.9 that the code defines (qdjax before AUDIT #16).
+    wall_material: str = "default_fixture"
     ball_radius: float = 0.15
     ball_density: float = 1.0
     ball_restitution: float = 0.9
@@ -43,12 +52,45 @@ class TableParams:
     ball_start: tuple[float, float] = (-0.5, 0.2)
     link_lengths: tuple[float, float] = (1.0, 1.0)
     link_width: float = 0.1
+    #: "box2d": link 1's box starts 0.1 behind the elbow (centred at elbow + 0.4, spanning
+    #: -0.1 ... +0.9; reach 1.9), as the authors build it. "segment": both links run joint to
+    #: joint + length (reach 2.0; qdjax before AUDIT #17).
+    link_geometry: str = "box2d"
+    #: "box2d": every polygon (walls, links) carries Box2D's b2_polygonRadius = 0.01 skin, so a
+    #: ball touches a wall with its centre 0.16 from the wall's face. "none": bare shapes.
+    skin: str = "box2d"
     link_restitution: float = 0.0
     link_friction: float = 0.9
+    link_densities: tuple[float, float] = (5.0, 1.0)
+    #: Joint limits (None: free), and the joint motors' maximum torques (the dynamic arm's).
     joint_limits: tuple[float | None, float | None] = (0.4 * math.pi, 0.9 * math.pi)
+    motor_torques: tuple[float, float] = (100.0, 100.0)
     max_joint_speed: float = 1.0
     dt: float = 1.0 / 60.0
     solver_iterations: int = 3
+
+    def __post_init__(self):
+        for name, choices in (("wall_material", WALL_MATERIALS), ("link_geometry", LINK_GEOMETRIES), ("skin", SKINS)):
+            value = getattr(self, name)
+            if value not in choices:
+                raise ValueError(f"TableParams.{name}={value!r}: valid choices are {', '.join(map(repr, choices))}")
+
+    @property
+    def wall_restitution(self) -> float:
+        return WALL_MATERIALS[self.wall_material][0]
+
+    @property
+    def wall_friction(self) -> float:
+        return WALL_MATERIALS[self.wall_material][1]
+
+    @property
+    def skin_radius(self) -> float:
+        return SKINS[self.skin]
+
+    @property
+    def link1_start(self) -> float:
+        """Where link 1's box starts, along the link from the elbow."""
+        return LINK_GEOMETRIES[self.link_geometry]
 
     @property
     def inner(self) -> float:
@@ -83,29 +125,44 @@ def table_reset(p: TableParams) -> TableState:
     )
 
 
-def arm_points(p: TableParams, joints):
-    """Base, elbow and tip (3, 2) of the arm for joint angles (2,)."""
+def _direction(angle):
+    """Unit vector of a link at absolute angle `angle` (0 = up, counter-clockwise)."""
+    return jnp.stack([-jnp.sin(angle), jnp.cos(angle)])
+
+
+def link_boxes(p: TableParams, joints):
+    """Each link's box as its joint (the point it turns about), and the two ends of its axis:
+    three (2, 2) arrays (link 0, link 1) stacked to (2, 2)."""
     base = jnp.asarray(p.base, jnp.float32)
-    a0 = joints[0]
-    a1 = joints[0] + joints[1]
-    elbow = base + p.link_lengths[0] * jnp.stack([-jnp.sin(a0), jnp.cos(a0)])
-    tip = elbow + p.link_lengths[1] * jnp.stack([-jnp.sin(a1), jnp.cos(a1)])
-    return jnp.stack([base, elbow, tip])
+    u0, u1 = _direction(joints[0]), _direction(joints[0] + joints[1])
+    elbow = base + p.link_lengths[0] * u0
+    s1 = p.link1_start
+    joint = jnp.stack([base, elbow])
+    start = jnp.stack([base, elbow + s1 * u1])
+    end = jnp.stack([elbow, elbow + (s1 + p.link_lengths[1]) * u1])
+    return joint, start, end
+
+
+def arm_points(p: TableParams, joints):
+    """Base, elbow and tip (3, 2) of the arm for joint angles (2,); the tip is the far end of
+    link 1's box."""
+    joint, _, end = link_boxes(p, joints)
+    return jnp.stack([joint[0], joint[1], end[1]])
 
 
 def arm_in_walls(p: TableParams, joints):
-    """Whether a link's rectangle crosses a wall's inner face (the base end of link 0 is
-    jointed to the bottom wall and does not count)."""
-    pts = arm_points(p, joints)
+    """Whether a link's box (with its skin) crosses a wall's face (with its skin); the base end
+    of link 0 is jointed to the bottom wall and does not count."""
+    _, start, end = link_boxes(p, joints)
     corners = []
     for i in range(2):
-        a, b = pts[i], pts[i + 1]
+        a, b = start[i], end[i]
         axis = (b - a) / p.link_lengths[i]
         across = 0.5 * p.link_width * jnp.stack([-axis[1], axis[0]])
         ends = [b] if i == 0 else [a, b]
         corners += [e + sign * across for e in ends for sign in (1.0, -1.0)]
     c = jnp.stack(corners)
-    return jnp.any(jnp.abs(c) > p.inner)
+    return jnp.any(jnp.abs(c) > p.inner - 2 * p.skin_radius)
 
 
 def move_arm(p: TableParams, joints, action):
@@ -130,15 +187,18 @@ def _cross(w, r):
 class ArmPose:
     """What contacts need of the arm in one step: joint points, link axes, angular speeds."""
 
-    points: jax.Array  # (3, 2) base, elbow, tip
+    joint: jax.Array  # (2, 2) the point each link turns about (base, elbow)
+    start: jax.Array  # (2, 2) near end of each link's box axis
+    end: jax.Array  # (2, 2) far end
     omega: jax.Array  # (2,) angular speed of each link
     elbow_velocity: jax.Array  # (2,)
 
 
 def arm_pose(p: TableParams, joints, joint_speeds) -> ArmPose:
-    pts = arm_points(p, joints)
+    joint, start, end = link_boxes(p, joints)
     omega = jnp.stack([joint_speeds[0], joint_speeds[0] + joint_speeds[1]])
-    return ArmPose(points=pts, omega=omega, elbow_velocity=_cross(omega[0], pts[1] - pts[0]))
+    return ArmPose(joint=joint, start=start, end=end, omega=omega,
+                   elbow_velocity=_cross(omega[0], joint[1] - joint[0]))
 
 
 WALL_NORMALS = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))  # left, right, bottom, top
@@ -151,7 +211,7 @@ def shape_contact(p: TableParams, k: int, ball, arm: ArmPose):
         n = jnp.asarray(WALL_NORMALS[k], jnp.float32)
         return n, p.inner + ball @ n, jnp.zeros(2, jnp.float32)
     i = k - 4
-    a, b = arm.points[i], arm.points[i + 1]
+    a, b = arm.start[i], arm.end[i]
     axis = (b - a) / p.link_lengths[i]
     across = jnp.stack([-axis[1], axis[0]])
     centre = 0.5 * (a + b)
@@ -165,7 +225,7 @@ def shape_contact(p: TableParams, k: int, ball, arm: ArmPose):
     # A centre inside the link (prevented by the projection, kept well defined) is pushed across.
     n = jnp.where(d > 1e-6, off / d, across * jnp.where(v >= 0, 1.0, -1.0))
     origin_velocity = jnp.zeros(2, jnp.float32) if i == 0 else arm.elbow_velocity
-    return n, d, origin_velocity + _cross(arm.omega[i], closest - a)
+    return n, d, origin_velocity + _cross(arm.omega[i], closest - arm.joint[i])
 
 
 def shape_distances(p: TableParams, ball, arm: ArmPose):
@@ -185,7 +245,7 @@ def _project(p: TableParams, ball, arm: ArmPose):
     faces, where one-at-a-time projections would zig-zag)."""
     for _ in range(p.solver_iterations):
         normals, dists, _ = _contacts(p, ball, arm)
-        depth = p.ball_radius - dists
+        depth = p.ball_radius + p.skin_radius - dists
         i = jnp.argmax(depth)
         j = jnp.argmax(jnp.where(jnp.arange(6) == i, -jnp.inf, depth))
         ni, nj, di, dj = normals[i], normals[j], depth[i], depth[j]
@@ -209,7 +269,7 @@ def _solve_contacts(p: TableParams, ball, velocity, spin, arm: ArmPose):
             other = p.wall_restitution if k < 4 else p.link_restitution
             restitution = max(p.ball_restitution, other)
             friction = math.sqrt(p.ball_friction * (p.wall_friction if k < 4 else p.link_friction))
-            n, touching = normals[k], dists[k] < r
+            n, touching = normals[k], dists[k] < r + p.skin_radius
             r_c = -r * n  # centre -> contact point
             v_rel = velocity + _cross(spin, r_c) - shape_velocities[k]
             vn = v_rel @ n
@@ -231,7 +291,7 @@ def table_step(p: TableParams, s: TableState, action) -> TableState:
     ball = s.ball + p.dt * velocity
 
     def clear(b, arm):
-        return jnp.all(shape_distances(p, b, arm) >= p.ball_radius - 1e-4)
+        return jnp.all(shape_distances(p, b, arm) >= p.ball_radius + p.skin_radius - 1e-4)
 
     moving, resting = arm_pose(p, joints, joint_speeds), arm_pose(p, s.joints, jnp.zeros(2, jnp.float32))
     moved = _solve_contacts(p, ball, velocity, spin, moving)
@@ -285,9 +345,9 @@ def table_render(p: TableParams, background, render_state, with_arm: bool):
     pixel = 2 * h / size
     img = jnp.asarray(background)
     if with_arm:
-        pts = arm_points(p, render_state[2:4])
-        cov = jnp.maximum(render2d.capsule(grid, pts[0], pts[1], 0.5 * p.link_width, pixel),
-                          render2d.capsule(grid, pts[1], pts[2], 0.5 * p.link_width, pixel))
+        _, start, end = link_boxes(p, render_state[2:4])
+        cov = jnp.maximum(render2d.capsule(grid, start[0], end[0], 0.5 * p.link_width, pixel),
+                          render2d.capsule(grid, start[1], end[1], 0.5 * p.link_width, pixel))
         img = render2d.paint(img, cov, GREY_ARM)
     ball = render2d.disk(grid, render_state[:2], p.ball_radius, pixel)
     return render2d.paint(img, ball, render2d.BLUE)
