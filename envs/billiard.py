@@ -1,13 +1,17 @@
 """Billiard (TAXONS): the Curling table with TAXONS' parameters and an open-loop DMP policy.
 
-Same physics as Curling (`envs/table.py`) with ball radius 0.2, density 0.5, restitution 0.7,
-damping 1 (linear and angular), links of restitution 0 (TAXONS' LINK_ELASTICITY), joint 0 limited
-to +-pi/2 and joint 1 free, as in the original gym_billiard. The policy is a 5th-degree polynomial
-DMP per joint of the normalised time (genome 12), giving joint speeds. 300 steps (the text says
-500). Two holes at (-1.5, 1.5) and (1.5, 1.5), radius 0.4: as in the original, the episode ends
-when the ball's centre enters one, and a final position inside a hole is rewarded (R - d) / R.
-The descriptor is the final ball position (grid [-1.35, 1.35]^2). Frames never show the arm:
-TAXONS moves it out of the table before the final observation.
+What this module owns: the task; the physics is `envs/table.py` with `BILLIARD_TABLE`. From the
+authors' code (GPaolo/taxons gym_billiard): ball density 0.5, restitution 0.7, damping 1 (linear
+and angular), links of restitution 0 (LINK_ELASTICITY), joint limits +-0.4 pi and +-0.9 pi, both
+enabled, motor torques 1e5 / 1e4 (AUDIT #19; qdjax had pi/2 and a free joint 1, the limits of an
+earlier gym_billiard: `joint_limits=(0.5 * math.pi, None)` gives them back). The ball radius 0.2
+is SPEC's (that code's parameters file says 0.15; not changed here). Walls, skin and link 1's span are Curling's (the
+same physics code). The policy is a 5th-degree polynomial DMP per joint of the normalised time
+(genome 12), giving joint speeds. 300 steps (the code; the text says 500). Two holes at
+(-1.5, 1.5) and (1.5, 1.5), radius 0.4: as in the original, the episode ends when the ball's
+centre enters one, and a final position inside a hole is rewarded (R - d) / R. The descriptor
+is the final ball position (grid [-1.35, 1.35]^2). Frames never show the arm: TAXONS moves it
+out of the table before the final observation. Box2D lets Billiard's bodies sleep; this does not.
 """
 from __future__ import annotations
 

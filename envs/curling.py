@@ -1,13 +1,17 @@
 """Curling (SERENE/STAX): a two-link arm pushes a ball across a 3x3 table towards two goals.
 
-The table, ball and arm physics live in `envs/table.py` (Box2D-style, re-written in jnp). Ball
-radius 0.15, density 1, restitution 0.9, friction 0.9, linear damping 1.1, angular damping 2,
-start (-0.5, 0.2); walls 0.1 thick (inner faces at +-1.45, restitution 0.95); links 1.0 long and
-0.1 wide based at (0, -1.5), joint limits +-0.4 pi and +-0.9 pi, joint speed = clip(action) rad/s.
-500 steps of 1/60 s. Inputs (6): ball x, y, joint angles and speeds; controller 6-5-5-5-2 (genome
-94). Reward areas (0.8, 0.8) r 0.4 and (0.8, -0.8) r 0.2 pay (R - d) / R at the final step. The
-descriptor is the final ball position (grid [-1.35, 1.35]^2). The render shows the arm: it is the
-distractor the thesis discusses.
+What this module owns: the task (episode, controller, reward areas, descriptor, frames); the
+physics is `envs/table.py` with the default `TableParams`. The values are the authors' code
+(SERENE gym_billiard Curling, pybox2d 2.3.10): ball radius 0.15, density 1, restitution 0.9,
+friction 0.9, linear damping 1.1, angular damping 2, start (-0.5, 0.2), a bullet; walls 0.1 thick
+(inner faces at +-1.45) with pybox2d's default fixture, so ball-wall contacts mix to restitution
+0.9, friction 0.42; links 0.1 wide, link 0 from the base to the elbow 1.0 away, link 1's box from
+0.1 behind the elbow to 0.9 beyond, density 5 / 1, friction 0.9, restitution 0, based at
+(0, -1.5); joint limits +-0.4 pi and +-0.9 pi, motor torque 100, joint speed = clip(action)
+rad/s; Box2D's 0.01 polygon skin. 500 steps of 1/60 s. Inputs (6): ball x, y, joint angles and
+speeds; controller 6-5-5-5-2 (genome 94). Reward areas (0.8, 0.8) r 0.4 and (0.8, -0.8) r 0.2
+pay (R - d) / R at the final step (the text's rule). The descriptor is the final ball position
+(grid [-1.35, 1.35]^2). The render shows the arm: it is the distractor the thesis discusses.
 """
 from __future__ import annotations
 

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from envs import evaluate, make_env, table
-from envs.table import TableState
 
 DT = 1.0 / 60.0
 
@@ -30,20 +29,20 @@ def curling_step(curling):
     return jax.jit(curling.step)
 
 
-def state(ball, velocity=(0.0, 0.0), joints=(0.0, 0.0), spin=0.0):
-    f = lambda v: jnp.asarray(np.asarray(v, np.float32))
-    return TableState(ball=f(ball), velocity=f(velocity), spin=f(spin), joints=f(joints), joint_speeds=f((0.0, 0.0)))
+def state(ball, velocity=(0.0, 0.0), joints=(0.0, 0.0), spin=0.0, p=table.TableParams()):
+    return table.table_state(p, ball, velocity=velocity, spin=spin, joints=joints)
 
 
 ARM_AWAY = (0.4 * math.pi, 0.0)  # arm rotated clockwise against its limit, lying low on the right
 
 
-def arm_points_np(joints, base=(0.0, -1.5), lengths=(1.0, 1.0)):
+def arm_points_np(joints, base=(0.0, -1.5), lengths=(1.0, 1.0), start1=-0.1):
+    """Base, elbow, and link 1's box ends (it starts 0.1 behind the elbow: AUDIT #17)."""
     a0, a1 = joints[0], joints[0] + joints[1]
     b = np.array(base)
+    u1 = np.array([-np.sin(a1), np.cos(a1)])
     e = b + lengths[0] * np.array([-np.sin(a0), np.cos(a0)])
-    t = e + lengths[1] * np.array([-np.sin(a1), np.cos(a1)])
-    return b, e, t
+    return b, e, e + start1 * u1, e + (start1 + lengths[1]) * u1
 
 
 def dist_to_link(p, a, b, half_width):
@@ -75,32 +74,37 @@ def test_free_ball_decays_exactly_by_the_damping_law(curling, curling_step):
     assert float(s.ball[0]) == pytest.approx(x, abs=1e-5)
 
 
-def test_wall_bounce_keeps_095_of_the_normal_speed(curling, curling_step):
-    inner = 1.45 - 0.15
+INNER = 1.45 - 0.01 - 0.15  # the walls' faces, their 0.01 skin, the ball's radius
+
+
+def test_wall_bounce_keeps_09_of_the_normal_speed(curling, curling_step):
+    """Ball restitution 0.9, wall 0 (pybox2d's default fixture): Box2D's max is 0.9."""
+    inner = INNER
     s = state((inner - 0.02, 0.0), velocity=(3.0, 0.0), joints=ARM_AWAY)
     s1 = curling_step(s, jnp.zeros(2))
     incoming = 3.0 / (1 + DT * 1.1)
-    assert float(s1.velocity[0]) == pytest.approx(-0.95 * incoming, rel=1e-5)
+    assert float(s1.velocity[0]) == pytest.approx(-0.9 * incoming, rel=1e-5)
     assert float(s1.ball[0]) <= inner + 1e-6  # projected out of the wall
     assert abs(float(s1.velocity[1])) < 1e-6 and abs(float(s1.spin)) < 1e-4
 
 
 def test_slow_impacts_do_not_bounce(curling, curling_step):
-    inner = 1.45 - 0.15
+    inner = INNER
     s = state((inner - 0.005, 0.0), velocity=(0.5, 0.0), joints=ARM_AWAY)
     s1 = curling_step(s, jnp.zeros(2))
     assert abs(float(s1.velocity[0])) < 1e-6  # Box2D: below 1 m/s the contact is inelastic
 
 
 def test_oblique_bounce_obeys_coulomb_friction_and_spins_the_ball(curling, curling_step):
-    inner = 1.45 - 0.15
+    inner = INNER
     s = state((0.0, inner - 0.02), velocity=(2.0, 3.0), joints=ARM_AWAY)
     s1 = curling_step(s, jnp.zeros(2))
     damp = 1 / (1 + DT * 1.1)
     dvn = float(s1.velocity[1]) - 3.0 * damp
     dvt = float(s1.velocity[0]) - 2.0 * damp
-    assert float(s1.velocity[1]) == pytest.approx(-0.95 * 3.0 * damp, rel=1e-4)
-    assert dvt < 0 and abs(dvt) <= 0.9 * abs(dvn) + 1e-6  # friction opposes sliding, bounded by mu
+    assert float(s1.velocity[1]) == pytest.approx(-0.9 * 3.0 * damp, rel=1e-4)
+    mu = math.sqrt(0.9 * 0.2)  # ball 0.9, wall 0.2 (Box2D's default fixture)
+    assert dvt < 0 and abs(dvt) <= mu * abs(dvn) + 1e-6  # friction opposes sliding, bounded by mu
     assert float(s1.spin) != 0.0
     # rolling at the rim cannot exceed sticking: tangential contact speed keeps its sign or stops
     vt_contact = float(s1.velocity[0]) + float(s1.spin) * 0.15
@@ -118,19 +122,19 @@ def random_rollouts(curling):
 def test_ball_never_overlaps_a_wall_or_a_link_and_joint_limits_hold(random_rollouts):
     rs = random_rollouts.render_states.reshape(-1, 4)
     ball, joints = rs[:, :2], rs[:, 2:]
-    assert np.all(np.abs(ball) <= 1.45 - 0.15 + 1e-5)
+    assert np.all(np.abs(ball) <= INNER + 1e-5)
     assert np.all(np.abs(joints[:, 0]) <= 0.4 * math.pi + 1e-5)
     assert np.all(np.abs(joints[:, 1]) <= 0.9 * math.pi + 1e-5)
     worst = np.inf
     for p, q in zip(ball, joints):
-        b, e, t = arm_points_np(q)
-        worst = min(worst, dist_to_link(p, b, e, 0.05), dist_to_link(p, e, t, 0.05))
-    assert worst >= 0.15 - 1e-3, worst
+        b, e, s1, t1 = arm_points_np(q)
+        worst = min(worst, dist_to_link(p, b, e, 0.05), dist_to_link(p, s1, t1, 0.05))
+    assert worst >= 0.16 - 1e-3, worst  # ball radius and the links' skin
     # the arm itself stays on the table: every link corner inside the walls' inner faces
     # (link 0's base end is jointed to the bottom wall)
     for q in joints[::7]:
-        b, e, t = arm_points_np(q)
-        for i, (a, c) in enumerate([(b, e), (e, t)]):
+        b, e, s1, t1 = arm_points_np(q)
+        for i, (a, c) in enumerate([(b, e), (s1, t1)]):
             u = (c - a) / np.linalg.norm(c - a)
             n = 0.05 * np.array([-u[1], u[0]])
             corners = [c + n, c - n] + ([] if i == 0 else [a + n, a - n])
@@ -147,13 +151,13 @@ def test_scripted_sweep_moves_the_ball_without_tunnelling(curling, curling_step)
     side0 = None
     for _ in range(90):
         s = curling_step(s, jnp.array([1.0, 1.0]))  # counter-clockwise sweep, towards the ball
-        b, e, t = arm_points_np(np.asarray(s.joints))
+        b, e, s1, t = arm_points_np(np.asarray(s.joints))
         p = np.asarray(s.ball)
         cross2 = lambda u, v: u[0] * v[1] - u[1] * v[0]
         cross = cross2(t - e, p - e) if np.linalg.norm(p - e) < np.linalg.norm(p - b) else cross2(e - b, p - b)
         side0 = np.sign(cross) if side0 is None else side0
         assert np.sign(cross) == side0
-        assert dist_to_link(p, b, e, 0.05) >= 0.15 - 1e-3 and dist_to_link(p, e, t, 0.05) >= 0.15 - 1e-3
+        assert dist_to_link(p, b, e, 0.05) >= 0.16 - 1e-3 and dist_to_link(p, s1, t, 0.05) >= 0.16 - 1e-3
     assert np.linalg.norm(np.asarray(s.ball) - np.array([-0.9, 0.05])) > 0.2
 
 
