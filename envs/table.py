@@ -35,8 +35,12 @@ Two arms (`TableParams.arm`):
 - "dynamic" (Box2D's solver): the links are bodies (density 5 / 1, box inertia) held by revolute
   joints with limits and torque-limited motors, solved as Box2D v2.3 does (warm-started sequential
   impulses, velocity iterations joints first, then position iterations with Box2D's stopping
-  rule per island, then the ball's time of impact). With the authors' 100 / 100 iterations it
-  reproduces the original in distribution, but it costs a thousand times the kinematic arm.
+  rule per island, then the ball's time of impact). Measured on the 1,000 reference genomes
+  (../shared/data/original_outcomes/curling.npz), with the authors' 100 / 100 iterations: energy
+  distance 0.0010 (permutation p = 0.51; the kinematic default 0.018, p = 0.005), 76 % of the
+  genomes within 0.05 of the original (67 %); but 19 % of the balls end on the left wall against
+  the original's 34 % (the kinematic default 31 %): many leave it slowly after a late knock. It
+  costs about a thousand times the kinematic arm on a CPU.
 Not modelled: link-wall continuous collision, TOI sub-steps after the first in a step, sleeping
 (Billiard's bodies may sleep in Box2D), Box2D's contact ordering within an island.
 """
@@ -102,23 +106,29 @@ class TableParams:
     motor_torques: tuple[float, float] = (100.0, 100.0)
     max_joint_speed: float = 1.0
     dt: float = 1.0 / 60.0
-    #: "dynamic": the links are bodies driven by joint motors (torque-limited), solved as
-    #: Box2D does. "kinematic": the arm moves at the commanded speed unless a link or a wedged
-    #: ball would go into a wall, contacts with `solver_iterations` passes (qdjax before #18).
+    #: "kinematic" (default, fast): the arm moves at the commanded speed unless a link or a
+    #: wedged ball would go into a wall; contacts in `solver_iterations` passes. "dynamic":
+    #: Box2D's solver, the links bodies driven by torque-limited joint motors (closest to the
+    #: original, about a thousand times slower on a CPU; see the module docstring).
     arm: str = "kinematic"
     solver_iterations: int = 3  # kinematic arm
-    #: Kinematic arm: "free_link": a link striking the ball afresh hits it as a free body (the
-    #: effect of Box2D's continuous collision of the bullet ball); "rigid_arm": as an immovable
-    #: arm (qdjax before #18).
+    #: Kinematic arm: "free_link": a link striking the ball afresh hits it with that link's
+    #: free-body mass (the effect of the bullet ball's time-of-impact solve in Box2D);
+    #: "rigid_arm": as an immovable arm (qdjax before AUDIT #18).
     link_impacts: str = "free_link"
-    velocity_iterations: int = 100  # dynamic arm (Box2D's, as the authors set it)
+    #: Dynamic arm: Box2D's velocity / position iterations (the authors set 100 / 100; Box2D
+    #: stops the position iterations of an island once it is within its slops, and so does this,
+    #: by masking the remaining ones).
+    velocity_iterations: int = 100
     position_iterations: int = 100
-    #: The ball is a Box2D bullet: continuous collision against walls and links.
+    #: Dynamic arm: the ball's continuous collision (it is a Box2D bullet), its bisection steps
+    #: for the time of impact, and the TOI solve's iterations (Box2D: at most 20 position
+    #: iterations, stopping at -1.5 slops, and the step's velocity iterations).
     ball_toi: bool = True
     toi_bisections: int = 12
     toi_position_iterations: int = 6
     toi_velocity_iterations: int = 100
-    #: Unroll the solver's iterations into the step (fuses on a CPU; compiles slower).
+    #: Unroll factor of the dynamic solver's loops (`lax.fori_loop`); 1 keeps compiles short.
     solver_unroll: int | bool = 1
 
     def __post_init__(self):
@@ -126,6 +136,10 @@ class TableParams:
             value = getattr(self, name)
             if value not in choices:
                 raise ValueError(f"TableParams.{name}={value!r}: valid choices are {', '.join(map(repr, choices))}")
+        for name in ("solver_iterations", "velocity_iterations", "position_iterations", "toi_bisections",
+                     "toi_position_iterations", "toi_velocity_iterations"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"TableParams.{name}={getattr(self, name)!r}: must be >= 1")
 
     @property
     def wall_restitution(self) -> float:

@@ -116,11 +116,12 @@ def test_ball_resting_on_a_wall_keeps_the_skin_between(arm, step):
 
 def test_billiard_joints_stop_at_04_pi_and_09_pi():
     """TAXONS' gym_billiard: joint limits +-0.4 pi and +-0.9 pi, both enabled (it was pi/2 and
-    free), motor torques 1e5 / 1e4. Driven at full speed, the joints stop at the limits."""
+    free), motor torques 1e5 / 1e4. Driven at full speed, the dynamic arm's joints stop at the
+    limits (Box2D's limit constraint; the kinematic arm clips to them: test_table.py)."""
     env = make_env("billiard")
     assert env.params.joint_limits == pytest.approx((0.4 * math.pi, 0.9 * math.pi))
     assert env.params.motor_torques == (1e5, 1e4)
-    p = dataclasses.replace(env.params, **FAST)
+    p = dataclasses.replace(env.params, arm="dynamic", **FAST)
     f = jax.jit(lambda s, a: table.table_step(p, s, a))
     s = table.table_state(p, (1.0, 1.0))
     for _ in range(240):  # 4 s at 1 rad/s: past both limits
@@ -138,7 +139,7 @@ def test_ball_pinned_between_link_and_wall_is_held_by_friction():
     |n_l.y| <= (mu_wall + mu_link) |n_l.x|, mu_wall = sqrt(0.9 * 0.2), mu_link = 0.9: here
     0.60 <= 1.32 * 0.80. The kinematic arm (qdjax before #18) pushes the ball out of the wedge
     instead, and it slides down the wall."""
-    p = table.TableParams()
+    p = table.TableParams(arm="dynamic")
     body = lambda s, _: (table.table_step(p, s, jnp.array([1.0, 0.0])), None)
     run = jax.jit(lambda s, n: jax.lax.fori_loop(0, n, lambda i, s: body(s, None)[0], s), static_argnums=1)
     s = run(table.table_state(p, (-1.0, 0.0)), 90)
@@ -153,7 +154,7 @@ def test_ball_pinned_between_link_and_wall_is_held_by_friction():
     assert slide <= (math.sqrt(0.9 * 0.2) + 0.9) * press
     assert float(held.ball[1]) == pytest.approx(-0.218, abs=0.02)
     assert float(held.joints[0]) == pytest.approx(0.702, abs=0.01)
-    kin = table.TableParams(arm="kinematic")
+    kin = table.TableParams(arm="kinematic", link_impacts="rigid_arm")
     kbody = lambda i, s: table.table_step(kin, s, jnp.array([1.0, 0.0]))
     slid = jax.jit(lambda s: jax.lax.fori_loop(0, 150, kbody, s))(table.table_state(kin, (-1.0, 0.0)))
     assert float(slid.ball[1]) < -0.5
