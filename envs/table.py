@@ -655,7 +655,7 @@ def _collide(p: TableParams, pos, ang):
             d = _dot(n, pos[0]) + p.inner
             sep = d - r - skin
             point = pos[0] + 0.5 * ((skin - d) - r) * n
-            out.append(dict(A=None, B=0, n=n, point=point, sep=sep, local=None))
+            out.append({"A": None, "B": 0, "n": n, "point": point, "sep": sep, "local": None})
         elif kind == "link":
             b = 1 + idx
             sep, nl, pl = _ball_link_manifold(p, pos[0], pos[b], ang[b], idx)
@@ -663,13 +663,13 @@ def _collide(p: TableParams, pos, ang):
             plane = pos[b] + _rot(ang[b], pl)
             d = _dot(pos[0] - plane, n)
             point = pos[0] + 0.5 * ((skin - d) - r) * n
-            out.append(dict(A=b, B=0, n=n, point=point, sep=sep, local=(nl, pl)))
+            out.append({"A": b, "B": 0, "n": n, "point": point, "sep": sep, "local": (nl, pl)})
         else:
             k, j = idx
             n = jnp.asarray(WALL_NORMALS[k], jnp.float32)
             corner = pos[2] + _rot(ang[2], jnp.asarray(_corner_locals(p)[j], jnp.float32))
             d = _dot(n, corner) + p.inner
-            out.append(dict(A=None, B=2, n=n, point=corner - 0.5 * d * n, sep=d - 2 * skin, local=None))
+            out.append({"A": None, "B": 2, "n": n, "point": corner - 0.5 * d * n, "sep": d - 2 * skin, "local": None})
     return out
 
 
@@ -686,7 +686,7 @@ def _slot_separation(p: TableParams, kind, idx, c, pos, ang, link1_rotation=None
         n = _rot(ang[b], nl)
         plane = pos[b] + _rot(ang[b], pl)
         return n, _dot(pos[0] - plane, n) - r - skin, pos[0]
-    k, j = idx
+    _k, j = idx
     cs, sn = link1_rotation if link1_rotation is not None else (jnp.cos(ang[2]), jnp.sin(ang[2]))
     lx, ly = _corner_locals(p)[j]
     corner = pos[2] + jnp.stack([cs * lx - sn * ly, sn * lx + cs * ly])
@@ -724,8 +724,8 @@ def _contact_setup(p, contacts, slots, pos, vel, w, inv_m, inv_i):
         vrel = _dot(_rel_velocity(vel, w, A, B, rA, rB), n)
         mu, e = _materials(p, kind)
         bias = jnp.where(vrel < -VELOCITY_THRESHOLD, -e * vrel, 0.0)
-        setup.append(dict(A=A, B=B, n=n, t=t, rA=rA, rB=rB, mu=mu, bias=bias,
-                          nm=jnp.where(on, 1.0 / kn, 0.0), tm=jnp.where(on, 1.0 / kt, 0.0)))
+        setup.append({"A": A, "B": B, "n": n, "t": t, "rA": rA, "rB": rB, "mu": mu, "bias": bias,
+                          "nm": jnp.where(on, 1.0 / kn, 0.0), "tm": jnp.where(on, 1.0 / kt, 0.0)})
     return setup
 
 
@@ -818,7 +818,7 @@ def _joint_position_pass(p, pos, ang, states, inv_m, inv_i, active=True):
     return ok
 
 
-def _dynamic_step(p: TableParams, s: "TableState", action) -> "TableState":
+def _dynamic_step(p: TableParams, s: TableState, action) -> TableState:
     """One Box2D world step (v2.3 order): damping, contact and joint set-up with warm starting,
     velocity iterations (joints, then contacts), position integration, position iterations
     (contacts, then joints), then the ball's continuous collision (`_ball_toi`)."""
@@ -843,7 +843,6 @@ def _dynamic_step(p: TableParams, s: "TableState", action) -> "TableState":
         _apply(vel, w, c["A"], c["B"], jn * c["n"] + jt * c["t"], c["rA"], c["rB"], inv_m, inv_i)
 
     # Joints: lever arms, mass matrices, limit states (from the angles at the step's start).
-    base = jnp.asarray(p.base, jnp.float32)
     anchors = _anchors(p)
     speeds = jnp.clip(action, -1.0, 1.0) * p.max_joint_speed
     joints = []
@@ -867,8 +866,8 @@ def _dynamic_step(p: TableParams, s: "TableState", action) -> "TableState":
             w[A] = w[A] - iA * (_crossv(rA, P) + motor + imp[2])
         vel[B] = vel[B] + inv_m[B] * P
         w[B] = w[B] + inv_i[B] * (_crossv(rB, P) + motor + imp[2])
-        joints.append(dict(A=A, B=B, rA=rA, rB=rB, mA=mA, iA=iA, state=state, lim=lim,
-                           K=_joint_mass(rA, rB, mA, iA, inv_m[B], inv_i[B]), max_imp=dt * p.motor_torques[j]))
+        joints.append({"A": A, "B": B, "rA": rA, "rB": rB, "mA": mA, "iA": iA, "state": state, "lim": lim,
+                           "K": _joint_mass(rA, rB, mA, iA, inv_m[B], inv_i[B]), "max_imp": dt * p.motor_torques[j]})
     jimp = [s.joint_impulse[j].at[2].set(jnp.where((joints[j]["state"] == 0) | (joints[j]["state"] != s.limit_state[j]), 0.0, s.joint_impulse[j][2])) for j in range(2)]
     jmot = [s.motor_impulse[0], s.motor_impulse[1]]
 

@@ -29,8 +29,11 @@ def curling_step(curling):
     return jax.jit(curling.step)
 
 
-def state(ball, velocity=(0.0, 0.0), joints=(0.0, 0.0), spin=0.0, p=table.TableParams()):
-    return table.table_state(p, ball, velocity=velocity, spin=spin, joints=joints)
+CURLING_TABLE = table.TableParams()
+
+
+def state(ball, velocity=(0.0, 0.0), joints=(0.0, 0.0), spin=0.0):
+    return table.table_state(CURLING_TABLE, ball, velocity=velocity, spin=spin, joints=joints)
 
 
 ARM_AWAY = (0.4 * math.pi, 0.0)  # arm rotated clockwise against its limit, lying low on the right

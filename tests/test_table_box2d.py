@@ -11,16 +11,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import shared_file
+
 from envs import evaluate, make_env, table
 
 DT = 1.0 / 60.0
 R, SKIN = 0.15, 0.01
 ARM_AWAY = (0.4 * math.pi, 0.0)  # lying low on the right, clear of the ball's path
 # A few iterations are exact for one contact or an arm at rest; they keep compiles short.
-FAST = dict(velocity_iterations=4, position_iterations=4, toi_velocity_iterations=4)
-ARMS = {"kinematic": dict(arm="kinematic"), "dynamic": dict(arm="dynamic", **FAST)}
+FAST = {"velocity_iterations": 4, "position_iterations": 4, "toi_velocity_iterations": 4}
+ARMS = {"kinematic": {"arm": "kinematic"}, "dynamic": dict(arm="dynamic", **FAST)}
 
 
 def stepper(**kw):
@@ -51,7 +51,7 @@ def test_defaults_are_the_authors_and_the_old_ones_stay_reachable():
 
 
 @pytest.mark.parametrize("material, e, mu", [("default_fixture", 0.9, math.sqrt(0.9 * 0.2)), ("wall_constants", 0.95, 0.9)])
-def test_wall_bounce_mixes_restitution_max_and_friction_geometric_mean(arm, material, e, mu):
+def test_wall_bounce_mixes_restitution_max_and_friction_geometric_mean(arm, step, material, e, mu):
     """Ball (m = pi r^2) hits the right wall at (3, 8) m/s, no spin, just touching it (0.002 deep
     in the skin). Box2D: the normal impulse jn = (1 + e) m vn; friction needs m vt / 3 to stop
     the rim sliding, m vt / k with k = 1 + m rc^2 / I = 1 + 2 (rc / r)^2 (rc: centre to contact
@@ -61,7 +61,7 @@ def test_wall_bounce_mixes_restitution_max_and_friction_geometric_mean(arm, mate
     vy' = 8 - 2.418. The WALL_* constants: e = 0.95, mu = 0.9: it sticks, vy' = 8 (1 - 1/k)."""
     if arm == "dynamic" and material != "default_fixture":
         pytest.skip("one compile of the dynamic arm is enough: the rule is the same")
-    p, f = stepper(wall_material=material, **ARMS[arm])
+    p, f = step if material == "default_fixture" else stepper(wall_material=material, **ARMS[arm])
     d = 1.0 / (1.0 + DT * 1.1)  # damping comes first
     x0 = 1.45 - SKIN - R + 0.002
     s1 = f(table.table_state(p, (x0, 0.0), velocity=(3.0, 8.0), joints=ARM_AWAY), jnp.zeros(2))
