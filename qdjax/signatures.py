@@ -17,10 +17,11 @@ c_w of log(S) = sum_w c_w P_w, where P_w is the Lie bracket of the standard fact
 Lyndon word w (w = uv with v its longest proper Lyndon suffix, P_w = [P_u, P_v]), Lyndon words
 ordered by length, then lexicographically.  Since P_w = w + (lexicographically larger words), the
 c_w come from the Lyndon-word coefficients of log(S) by one unitriangular solve per level,
-precomputed exactly in integers.  Own implementation rather than signax (pure JAX, works on jax
-0.10, same signature numbers): signax needs equinox and jaxtyping, was last released in 2023, its
-``logsignature`` is not in iisignature's basis (it gives the Lyndon-word coefficients without the
-solve), and its per-step update is not written for a ``vmap`` over genomes inside a ``scan``.
+precomputed exactly in integers.  Own implementation rather than signax 0.2.1 (pure JAX; on jax
+0.10 its signature gives the same numbers and its per-step update is this same Horner scheme):
+signax needs equinox and jaxtyping, has had no release since September 2023, and its
+``logsignature`` is not iisignature's (it returns the Lyndon words' coefficients in log(S), without
+the solve), while the part we need is a few dozen lines of jax.numpy.
 """
 from __future__ import annotations
 
@@ -33,6 +34,7 @@ import numpy as np
 from jax import lax
 
 Word = tuple[int, ...]
+Levels = tuple[jax.Array, ...]  # the online state: level k of shape (..., d, ..., d), k axes
 
 __all__ = [
     "signature_size",
@@ -42,6 +44,7 @@ __all__ = [
     "signature",
     "signature_init",
     "signature_update",
+    "signature_flatten",
     "signature_combine",
     "tensor_log",
     "signature_to_log",
@@ -176,15 +179,20 @@ def _update_flops(d: int, depth: int) -> int:
 
 
 # --------------------------------------------------------------------------------------------
-# tensor-algebra helpers on per-level arrays (level k: shape (..., d**k))
+# tensor-algebra helpers on per-level arrays: level k has shape (..., d, ..., d), k trailing axes
 
 
-def _levels(flat: jax.Array, d: int, depth: int) -> list[jax.Array]:
+def _levels(flat: jax.Array, d: int, depth: int) -> Levels:
     out, o = [], 0
     for k in range(1, depth + 1):
-        out.append(flat[..., o : o + d**k])
+        out.append(flat[..., o : o + d**k].reshape(*flat.shape[:-1], *(d,) * k))
         o += d**k
-    return out
+    return tuple(out)
+
+
+def _flat(levels: Sequence[jax.Array]) -> jax.Array:
+    """Row-major flattening of each level: lexicographic words, first letter most significant."""
+    return jnp.concatenate([lv.reshape(*lv.shape[: lv.ndim - k], -1) for k, lv in enumerate(levels, 1)], axis=-1)
 
 
 def _dim_from_size(n: int, depth: int) -> int:
@@ -196,31 +204,25 @@ def _dim_from_size(n: int, depth: int) -> int:
     return d
 
 
-def _outer(a: jax.Array, b: jax.Array) -> jax.Array:
-    """(..., m) (x) (..., n) -> (..., m*n), index i*n + j (words concatenate, a's letters first)."""
-    if b.shape[-1] <= 4:
-        # one product per letter of b, then interleave: XLA on the CPU runs this several times
-        # faster than a broadcast with a tiny innermost axis when a batch axis leads (vmap)
-        prod = jnp.stack([a * b[..., j : j + 1] for j in range(b.shape[-1])], axis=-1)
-    else:
-        prod = a[..., :, None] * b[..., None, :]
-    return prod.reshape(*prod.shape[:-2], -1)
+def _outer(a: jax.Array, i: int, b: jax.Array, j: int) -> jax.Array:
+    """Level i (x) level j -> level i + j (words concatenate, a's letters first)."""
+    return jnp.expand_dims(a, tuple(range(-j, 0))) * jnp.expand_dims(b, tuple(range(-(i + j), -j)))
 
 
-def _mul(a0, a: list[jax.Array], b0, b: list[jax.Array], depth: int) -> list[jax.Array]:
+def _mul(a0, a: Levels, b0, b: Levels, depth: int) -> Levels:
     """Levels 1..depth of (a0 + a) (x) (b0 + b); a0, b0 Python scalars or None for zero."""
     out = []
     for k in range(1, depth + 1):
-        terms = [_outer(a[i - 1], b[k - i - 1]) for i in range(1, k)]
+        terms = [_outer(a[i - 1], i, b[k - i - 1], k - i) for i in range(1, k)]
         if a0 is not None:
             terms.append(b[k - 1] if a0 == 1 else a0 * b[k - 1])
         if b0 is not None:
             terms.append(a[k - 1] if b0 == 1 else b0 * a[k - 1])
         out.append(functools.reduce(jnp.add, terms) if terms else jnp.zeros_like(a[k - 1]))
-    return out
+    return tuple(out)
 
 
-def _exp_update(levels: list[jax.Array], delta: jax.Array, depth: int) -> list[jax.Array]:
+def _exp_update(levels: Levels, delta: jax.Array, depth: int) -> Levels:
     """Levels of S (x) exp(delta): new S_k = sum_j S_{k-j} (x) delta^{(x)j} / j!, by Horner:
     B = delta / k + S_1, then B = B (x) (delta / (k - i + 1)) + S_i for i = 2..k."""
     scaled = [delta] + [delta / j for j in range(2, depth + 1)]
@@ -228,9 +230,9 @@ def _exp_update(levels: list[jax.Array], delta: jax.Array, depth: int) -> list[j
     for k in range(1, depth + 1):
         b = scaled[k - 1] + levels[0]
         for i in range(2, k + 1):
-            b = _outer(b, scaled[k - i]) + levels[i - 1]
+            b = _outer(b, i - 1, scaled[k - i], 1) + levels[i - 1]
         new.append(b)
-    return new
+    return tuple(new)
 
 
 def _floating(x) -> jax.Array:
@@ -242,32 +244,42 @@ def _floating(x) -> jax.Array:
 # public API
 
 
-@functools.partial(jax.jit, static_argnames=("d", "depth", "batch_shape", "dtype"))
-def signature_init(d: int, depth: int, batch_shape: tuple[int, ...] = (), dtype=jnp.float32) -> jax.Array:
-    """The online state of a one-point path: the signature without its leading 1, all zeros,
-    shape batch_shape + (signature_size(d, depth),)."""
-    return jnp.zeros((*batch_shape, signature_size(d, depth)), dtype)
+def signature_init(d: int, depth: int, batch_shape: Sequence[int] = (), dtype=jnp.float32) -> Levels:
+    """The online state of a one-point path: the signature without its leading 1, all zeros, as a
+    tuple of levels, level k of shape batch_shape + (d,) * k (``signature_flatten`` makes it the
+    flat vector of ``signature``).  Levels kept as k-axis arrays make the vmapped update about
+    twice as fast on a CPU for d = 3 as a flat vector (whose per-step reshapes XLA copies), and
+    never slower for d = 2."""
+    _check(d, depth)
+    return tuple(jnp.zeros((*batch_shape, *(d,) * k), dtype) for k in range(1, depth + 1))
 
 
 @functools.partial(jax.jit, static_argnames=("depth",))
-def signature_update(state: jax.Array, increment: jax.Array, depth: int) -> jax.Array:
+def signature_update(state: Levels, increment: jax.Array, depth: int) -> Levels:
     """S <- S (x) exp(increment) (Chen's identity for one more linear segment).
 
-    state (..., signature_size(d, depth)) is the signature so far (``signature_init`` for a
-    one-point path); increment (..., d) is x_{t+1} - x_t; leading axes broadcast.  A zero
-    increment returns the state unchanged, bit for bit.  Cost per step (multiplies, adds,
-    divides): 226 flops for d = 2 and 1071 for d = 3 at depth 5 (sum over levels k of
-    d + sum_{i=2..k} 2 d^i, plus (K-1) d divides), against 62 / 363 numbers of state.
+    state is the signature so far as ``signature_init`` makes it (a tuple of ``depth`` levels,
+    level k of shape (..., d, ..., d)); increment (..., d) is x_{t+1} - x_t; leading axes
+    broadcast.  A zero increment returns the state unchanged, bit for bit.  Cost per step
+    (multiplies, adds, divides): 226 flops for d = 2 and 1071 for d = 3 at depth 5 (sum over
+    levels k of d + sum_{i=2..k} 2 d^i, plus (K-1) d divides), against 62 / 363 numbers of state.
     """
     increment = _floating(increment)
-    state = state.astype(increment.dtype) if state.dtype != increment.dtype else state
     d = increment.shape[-1]
-    n = signature_size(d, depth)
-    if state.shape[-1] != n:
-        raise ValueError(f"state has {state.shape[-1]} terms, d={d} depth={depth} needs {n}")
-    batch = jnp.broadcast_shapes(state.shape[:-1], increment.shape[:-1])
-    state, increment = jnp.broadcast_to(state, (*batch, n)), jnp.broadcast_to(increment, (*batch, d))
-    return jnp.concatenate(_exp_update(_levels(state, d, depth), increment, depth), axis=-1)
+    if not isinstance(state, (tuple, list)) or len(state) != depth:
+        raise ValueError(f"state must be the tuple of {depth} levels that signature_init makes")
+    batch = jnp.broadcast_shapes(increment.shape[:-1], *(lv.shape[: lv.ndim - k] for k, lv in enumerate(state, 1)))
+    levels = []
+    for k, lv in enumerate(state, 1):
+        if lv.shape[lv.ndim - k :] != (d,) * k:
+            raise ValueError(f"level {k} of the state has shape {lv.shape}; d={d} needs {k} trailing axes of {d}")
+        levels.append(jnp.broadcast_to(lv.astype(increment.dtype), (*batch, *(d,) * k)))
+    return _exp_update(tuple(levels), jnp.broadcast_to(increment, (*batch, d)), depth)
+
+
+def signature_flatten(state: Levels) -> jax.Array:
+    """The online state as the flat vector (..., signature_size(d, depth)) of ``signature``."""
+    return _flat(state)
 
 
 @functools.partial(jax.jit, static_argnames=("depth",))
@@ -279,12 +291,8 @@ def signature(path: jax.Array, depth: int) -> jax.Array:
         raise ValueError(f"path must be (..., T, d), got shape {path.shape}")
     d = path.shape[-1]
     increments = jnp.moveaxis(jnp.diff(path, axis=-2), -2, 0)  # (T-1, ..., d)
-    init = jnp.zeros((*path.shape[:-2], signature_size(d, depth)), path.dtype)
-
-    def step(s, dx):
-        return jnp.concatenate(_exp_update(_levels(s, d, depth), dx, depth), axis=-1), None
-
-    return lax.scan(step, init, increments)[0]
+    init = signature_init(d, depth, path.shape[:-2], path.dtype)
+    return _flat(lax.scan(lambda s, dx: (_exp_update(s, dx, depth), None), init, increments)[0])
 
 
 @functools.partial(jax.jit, static_argnames=("depth",))
@@ -294,8 +302,7 @@ def signature_combine(sig_a: jax.Array, sig_b: jax.Array, depth: int) -> jax.Arr
     to extend a signature by one segment use ``signature_update``."""
     sig_a, sig_b = jnp.broadcast_arrays(_floating(sig_a), _floating(sig_b))
     d = _dim_from_size(sig_a.shape[-1], depth)
-    a, b = _levels(sig_a, d, depth), _levels(sig_b, d, depth)
-    return jnp.concatenate(_mul(1, a, 1, b, depth), axis=-1)
+    return _flat(_mul(1, _levels(sig_a, d, depth), 1, _levels(sig_b, d, depth), depth))
 
 
 @functools.partial(jax.jit, static_argnames=("depth",))
@@ -303,27 +310,27 @@ def tensor_log(sig: jax.Array, depth: int) -> jax.Array:
     """log of 1 + sig in the truncated tensor algebra, expanded on all words (same layout as
     ``signature``; iisignature's ``logsig(..., 'X')``)."""
     sig = _floating(sig)
-    d = _dim_from_size(sig.shape[-1], depth)
-    x = _levels(sig, d, depth)
+    x = _levels(sig, _dim_from_size(sig.shape[-1], depth), depth)
     # log(1 + x) = x (x) (c_1 + x (x) (c_2 + ... + x (x) c_K)), c_n = (-1)^{n+1} / n
-    r0, r = (-1.0) ** (depth + 1) / depth, [jnp.zeros_like(lv) for lv in x]
+    r0, r = (-1.0) ** (depth + 1) / depth, tuple(jnp.zeros_like(lv) for lv in x)
     for n in range(depth - 1, 0, -1):
         r = _mul(None, x, r0, r, depth)
         r0 = (-1.0) ** (n + 1) / n
-    return jnp.concatenate(_mul(None, x, r0, r, depth), axis=-1)
+    return _flat(_mul(None, x, r0, r, depth))
 
 
 @functools.partial(jax.jit, static_argnames=("depth",))
-def signature_to_log(sig: jax.Array, depth: int) -> jax.Array:
-    """Log-signature (..., log_signature_size(d, depth)) in the Lyndon basis from a signature
-    (..., signature_size(d, depth)), e.g. the final state of the online accumulator."""
-    sig = _floating(sig)
+def signature_to_log(sig: jax.Array | Levels, depth: int) -> jax.Array:
+    """Log-signature (..., log_signature_size(d, depth)) in the Lyndon basis from a signature:
+    the flat vector (..., signature_size(d, depth)) or the online accumulator's state."""
+    sig = _floating(_flat(sig) if isinstance(sig, (tuple, list)) else sig)
     d = _dim_from_size(sig.shape[-1], depth)
-    logs = _levels(tensor_log(sig, depth), d, depth)
-    out = []
+    logs = tensor_log(sig, depth)
+    out, o = [], 0
     for k in range(1, depth + 1):
         idx, inv = _lyndon_projection(d, k)
-        coeffs = logs[k - 1][..., idx]
+        coeffs = logs[..., o + idx]
+        o += d**k
         if inv is not None:  # c = l M^{-1}: c_i = sum_j l_j inv[j, i]
             coeffs = jnp.matmul(coeffs, jnp.asarray(inv, sig.dtype), precision=lax.Precision.HIGHEST)
         out.append(coeffs)

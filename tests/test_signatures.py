@@ -7,6 +7,7 @@ reparametrisation, online = batch, zero increments exact).
 """
 from __future__ import annotations
 
+import itertools
 import math
 import time
 
@@ -134,15 +135,13 @@ def test_lyndon_words_are_lyndon_and_ordered():
             assert all(w < w[i:] for i in range(1, len(w))), w  # smaller than its proper suffixes
         # every Lyndon word is there: count the aperiodic necklaces of each length by brute force
         for k in range(1, 5):
-            import itertools
-
             brute = [w for w in itertools.product(range(d), repeat=k) if all(w < w[i:] + w[:i] for i in range(1, k))]
             assert brute == [w for w in words if len(w) == k]
 
 
 def test_word_layout_is_lexicographic_level_by_level():
     d = 3
-    words = [w for k in range(1, 4) for w in __import__("itertools").product(range(d), repeat=k)]
+    words = [w for k in range(1, 4) for w in itertools.product(range(d), repeat=k)]
     assert [sg.word_index(w, d) for w in words] == list(range(sg.signature_size(d, 3)))
     assert sg.word_index((0, 1), 2) == 3 and sg.word_index((1, 0), 2) == 4
     with pytest.raises(ValueError):
@@ -240,50 +239,58 @@ def test_invariant_under_reparametrisation():
     close(sg.log_signature(fine.astype(np.float32), 4), sg.log_signature(p.astype(np.float32), 4))
 
 
+def accumulate(path, depth):
+    """The online accumulator over a whole path, in one jitted scan."""
+    d = path.shape[-1]
+    step = lambda s, dx: (sg.signature_update(s, dx, depth), None)  # noqa: E731
+    return jax.lax.scan(step, sg.signature_init(d, depth), jnp.diff(path, axis=0))[0]
+
+
 def test_online_accumulator_equals_batch():
     rng = np.random.default_rng(6)
     for d, depth in [(2, 5), (3, 5), (1, 3)]:
         p = jnp.asarray(random_path(rng, 50, d), jnp.float32)
-
-        def online(path):
-            def step(s, dx):
-                return sg.signature_update(s, dx, depth), None
-
-            return jax.lax.scan(step, sg.signature_init(d, depth), jnp.diff(path, axis=0))[0]
-
-        close(jax.jit(online)(p), sg.signature(p, depth), tol=1e-6)
+        state = jax.jit(accumulate, static_argnums=1)(p, depth)
+        assert [lv.shape for lv in state] == [(d,) * k for k in range(1, depth + 1)]
+        close(sg.signature_flatten(state), sg.signature(p, depth), tol=1e-6)
         s = sg.signature_init(d, depth)  # step by step outside any scan
         for dx in np.diff(np.asarray(p), axis=0):
             s = sg.signature_update(s, dx, depth)
-        close(s, sg.signature(p, depth), tol=1e-6)
-        close(sg.signature_to_log(s, depth), sg.log_signature(p, depth), tol=1e-5)
+        close(sg.signature_flatten(s), sg.signature(p, depth), tol=1e-6)
+        close(sg.signature_to_log(s, depth), sg.log_signature(p, depth), tol=1e-5)  # from the state itself
 
 
 def test_zero_increments_leave_the_state_unchanged_exactly():
     rng = np.random.default_rng(7)
     for d, depth in [(2, 5), (3, 5)]:
-        s = sg.signature(random_path(rng, 30, d).astype(np.float32), depth)
+        s = accumulate(jnp.asarray(random_path(rng, 30, d), jnp.float32), depth)
         for zero in (np.zeros(d, np.float32), -np.zeros(d, np.float32)):
-            assert np.array_equal(np.asarray(sg.signature_update(s, zero, depth)), np.asarray(s))
+            for new, old in zip(sg.signature_update(s, zero, depth), s):
+                assert np.array_equal(np.asarray(new), np.asarray(old))
         # an episode that ends early pads with zero increments: same signature, bit for bit
         p = random_path(rng, 30, d).astype(np.float32)
         padded = np.concatenate([p, np.repeat(p[-1:], 70, axis=0)])
         a = np.asarray(sg.signature(np.stack([padded, padded]), depth))[0]
         b = np.asarray(sg.signature(np.stack([p, p]), depth))[0]
         assert np.array_equal(a, b)
-    assert np.array_equal(np.asarray(sg.signature_init(2, 5)), np.zeros(62, np.float32))
-    assert sg.signature_init(3, 2, batch_shape=(4,)).shape == (4, 12)
+    assert np.array_equal(np.asarray(sg.signature_flatten(sg.signature_init(2, 5))), np.zeros(62, np.float32))
+    assert sg.signature_flatten(sg.signature_init(3, 2, batch_shape=(4,))).shape == (4, 12)
 
 
 def test_update_broadcasts_and_checks_sizes():
     rng = np.random.default_rng(8)
     s = sg.signature_init(2, 3, batch_shape=(5,))
     dx = jnp.asarray(rng.standard_normal((5, 2)), jnp.float32)
-    out = sg.signature_update(s, dx, 3)
+    out = sg.signature_flatten(sg.signature_update(s, dx, 3))
     close(out, np.stack([np_signature(np.stack([np.zeros(2), x]), 3) for x in np.asarray(dx)]))
-    assert sg.signature_update(sg.signature_init(2, 3), dx, 3).shape == (5, 14)  # state broadcast
+    broadcast = sg.signature_update(sg.signature_init(2, 3), dx, 3)  # one state, five increments
+    assert [lv.shape for lv in broadcast] == [(5, 2), (5, 2, 2), (5, 2, 2, 2)]
     with pytest.raises(ValueError):
-        sg.signature_update(sg.signature_init(3, 3), dx, 3)
+        sg.signature_update(sg.signature_init(3, 3), dx, 3)  # d = 3 state, d = 2 increments
+    with pytest.raises(ValueError):
+        sg.signature_update(sg.signature_init(2, 3), dx, 4)  # depth 3 state, depth 4 asked
+    with pytest.raises(ValueError):
+        sg.signature_update(sg.signature(np.zeros((2, 2)), 3), dx, 3)  # a flat signature is no state
 
 
 def test_log_signature_of_a_straight_line():
@@ -350,12 +357,8 @@ def test_jit_vmap_grad():
     close(jax.grad(area)(poly), expected, tol=1e-5)
 
     # grad through the online accumulator equals grad through the batch function
-    def online(p):
-        step = lambda s, dx: (sg.signature_update(s, dx, 3), None)  # noqa: E731
-        return jax.lax.scan(step, sg.signature_init(2, 3), jnp.diff(p, axis=0))[0]
-
     weights = jnp.asarray(rng.standard_normal(14), jnp.float32)
-    g1 = jax.grad(lambda p: jnp.dot(weights, online(p)))(poly)
+    g1 = jax.grad(lambda p: jnp.dot(weights, sg.signature_flatten(accumulate(p, 3))))(poly)
     g2 = jax.grad(lambda p: jnp.dot(weights, sg.signature(p, 3)))(poly)
     close(g1, g2, tol=1e-5)
     g3 = jax.grad(lambda p: jnp.sum(sg.log_signature(p, 4) ** 2))(poly)
@@ -412,8 +415,7 @@ def test_time_sign_episode_against_iisignature(iis, request):
     xy = np.clip(0.1 + np.cumsum(rng.standard_normal((2001, 2)) * 0.004, axis=0), 0, 1)
     path = np.concatenate([xy, np.linspace(0, 2001 / 2000, 2001)[:, None]], axis=1)
     p32 = jnp.asarray(path, jnp.float32)
-    step = lambda s, dx: (sg.signature_update(s, dx, 5), None)  # noqa: E731
-    online = jax.jit(lambda p: jax.lax.scan(step, sg.signature_init(3, 5), jnp.diff(p, axis=0))[0])(p32)
+    online = sg.signature_flatten(jax.jit(accumulate, static_argnums=1)(p32, 5))
     assert online.shape == (363,)
     err = close(online, iis.sig(path, 5))
     close(sg.signature(p32[:, :2], 5), iis.sig(xy, 5))  # SIGN: 62 numbers
