@@ -248,8 +248,8 @@ def signature_init(d: int, depth: int, batch_shape: Sequence[int] = (), dtype=jn
     """The online state of a one-point path: the signature without its leading 1, all zeros, as a
     tuple of levels, level k of shape batch_shape + (d,) * k (``signature_flatten`` makes it the
     flat vector of ``signature``).  Levels kept as k-axis arrays make the vmapped update about
-    twice as fast on a CPU for d = 3 as a flat vector (whose per-step reshapes XLA copies), and
-    never slower for d = 2."""
+    2-2.4 times as fast on a CPU for d = 3 as a flat vector (whose per-step reshapes XLA copies),
+    and within the noise of it for d = 2 (vmap 200 x scan 2000, depth 5)."""
     _check(d, depth)
     return tuple(jnp.zeros((*batch_shape, *(d,) * k), dtype) for k in range(1, depth + 1))
 
