@@ -140,12 +140,13 @@ class ArchivePolicy(Part):
 
     def fields(self) -> tuple[Field, ...]:
         return (Field("archive_size", "entries in the novelty archive"),
-                Field("archive_coverage", "% of the grid reached by the archive's final points (TAXONS' coverage)"))
+                Field("archive_coverage", "% of the grid reached by the archive's final points (TAXONS' coverage)"),
+                Field("archive_dropped", "entries the full archive could not take", drop=True))
 
     def metrics(self, task, state) -> dict[str, jax.Array]:
         cells = grid.mark(grid.empty_grid(state.data.point.shape[-1]), state.data.point, state.mask,
                           task.descriptor_low, task.descriptor_high)
-        return dict(archive_size=state.count, archive_coverage=grid.coverage(cells))
+        return dict(archive_size=state.count, archive_coverage=grid.coverage(cells), archive_dropped=state.dropped)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -11,8 +11,11 @@ ancestor against the reward archive, improvement), run until the chunk ends or i
 novelty archive), its improvement re-estimated at the end of the chunk. The emitter rules
 themselves are `qdjax.emitters`.
 
-`parallel = E` runs E emitters (and bootstraps E candidates) in lockstep, sharing one rollout
-call; E = 1 is the thesis' one-at-a-time schedule. A chunk's phases, each one evaluation batch:
+`parallel = E` runs E emitters (and bootstraps up to E candidates) in lockstep, sharing one
+rollout call; E = 1, the default on every backend, is the thesis' one-at-a-time schedule. E > 1
+is a variant that changes the schedule (emitters take turns E at a time); its bootstrap batches
+never take more of a chunk than the one-at-a-time rule would from the same point (at most as
+many candidates as that rule would bootstrap one after the other before K_Bud / 3 is left). A chunk's phases, each one evaluation batch:
 bootstrap_population (E x 6), bootstrap_generation (E x 12, 5 times), emitter_generation
 (E x 12, until the chunk ends).
 """
@@ -28,16 +31,12 @@ import jax.numpy as jnp
 from qdjax import archive as archive_lib
 from qdjax import emitters as em
 from qdjax import novelty
-from qdjax.config import check_int, fail, per_backend, setting
+from qdjax.config import check_int, fail, setting
 from qdjax.exploitation import Exploitation, Request
 from qdjax.individuals import flatten, take
 from qdjax.metrics import Field
 from qdjax.selection import pareto_ranks
 
-# Emitters in lockstep off a CPU (parallel=0). A GPU rollout is launch-bound up to thousands of
-# genomes (HardMaze on an H100: 27 ms at 200, 45 ms at 32,768), so fewer, fuller emitter
-# batches are faster: a 500,000-evaluation HardMaze run takes 75.5 s with 16 (README).
-PARALLEL_ACCELERATOR = 16
 BOOT_POP, BOOT_GEN, EMIT, BOOT_END = 0, 1, 2, 3
 
 
@@ -80,19 +79,17 @@ class ElitistEmitters(Exploitation):
     population: int = setting(6, "M_E, genomes per emitter")
     offspring_per_parent: int = setting(2, "offspring per member and generation (12 per emitter generation)")
     bootstrap_generations: int = setting(5, "generations of a candidate's bootstrap")
-    parallel: int = setting(0, "E, emitters in lockstep; 0 = automatic: 1 on a CPU (the thesis), "
-                               f"{PARALLEL_ACCELERATOR} on an accelerator")
+    parallel: int = setting(1, "E, emitters in lockstep: 1 is the thesis' schedule; E > 1 a faster variant that "
+                               "changes it (on a GPU, filling it with seeds keeps the schedule)")
     max_emitters: int = setting(128, "capacity of the emitter set; when full the least improving are evicted")
     max_candidates: int = setting(256, "capacity of the candidate buffer; when full the most novel are kept")
     reward_archive_capacity: int = setting(0, "0 = automatic: min(budget, 5000); when full the best rewards are kept")
 
     def validate(self, name: str) -> None:
         for field, lo in [("population", 1), ("offspring_per_parent", 1), ("bootstrap_generations", 3),
-                          ("parallel", 0), ("max_emitters", 1), ("max_candidates", 1), ("reward_archive_capacity", 0)]:
+                          ("max_emitters", 1), ("max_candidates", 1), ("reward_archive_capacity", 0)]:
             check_int(f"{name}.{field}", getattr(self, field), lo)
-        e = self.parallel or 1
-        if e > self.max_emitters:
-            check_int(f"{name}.parallel", e, 0, self.max_emitters)
+        check_int(f"{name}.parallel", self.parallel, 1, self.max_emitters)
 
     def check(self, search) -> None:
         chunk = search.scheduler_chunk
@@ -104,8 +101,7 @@ class ElitistEmitters(Exploitation):
 
     def resolved(self, budget: int) -> "ElitistEmitters":
         """The automatic settings made explicit."""
-        return dataclasses.replace(self, parallel=self.parallel or per_backend(1, PARALLEL_ACCELERATOR),
-                                   reward_archive_capacity=self.reward_archive_capacity or min(budget, 5_000))
+        return dataclasses.replace(self, reward_archive_capacity=self.reward_archive_capacity or min(budget, 5_000))
 
     @property
     def bootstrap_cost(self) -> int:
@@ -170,6 +166,12 @@ class ElitistEmitters(Exploitation):
         left, xs = s.control.left, s.exploitation
         return (left > search.scheduler_chunk / 3) & (left >= self.bootstrap_cost) & (xs.cursor < xs.n_candidates)
 
+    def _serial_bootstraps(self, search, left):
+        """How many candidates the one-at-a-time rule would bootstrap from `left`: each needs
+        more than K_Bud / 3 and at least one bootstrap's cost left when it starts."""
+        above_third = jnp.ceil((left - search.scheduler_chunk / 3) / self.bootstrap_cost).astype(jnp.int32)
+        return jnp.maximum(0, jnp.minimum(above_third, left // self.bootstrap_cost))
+
     def _next_after_bootstrap(self, search, s):
         """Bootstrap another batch, or freeze the exploration reference and run emitters."""
         def emitters_phase(s):
@@ -222,7 +224,7 @@ class ElitistEmitters(Exploitation):
         xs, e = s.exploitation, self.parallel
         if phase == BOOT_POP:
             _, k_new, k_eval, _ = jax.random.split(s.key, 4)
-            n_b = jnp.minimum(jnp.minimum(e, s.control.left // self.bootstrap_cost), xs.n_candidates - xs.cursor)
+            n_b = jnp.minimum(jnp.minimum(e, self._serial_bootstraps(search, s.control.left)), xs.n_candidates - xs.cursor)
             slot_ok = jnp.arange(e) < n_b
             idx = jax.lax.dynamic_slice(xs.order, (xs.cursor,), (e,))
             batch = em.new_emitters(k_new, take(xs.candidates.ancestor, idx), xs.candidates.sigma[idx], self.population,
@@ -361,10 +363,15 @@ class ElitistEmitters(Exploitation):
                 Field("emitters_created", "emitters promoted so far"),
                 Field("emitters_terminated", "emitters stopped by stagnation so far"),
                 Field("explore_evaluations", "evaluations spent exploring"),
-                Field("exploit_assigned", "exploitation evaluations spent on each reward area", per_area=True))
+                Field("exploit_assigned", "exploitation evaluations spent on each reward area", per_area=True),
+                Field("reward_archive_dropped", "rewarded genomes the full reward archive dropped (it keeps the best)",
+                      drop=True),
+                Field("candidates_dropped", "candidates the full buffer dropped (it keeps the most novel)", drop=True),
+                Field("emitters_evicted", "emitters the full set evicted (it keeps the most improving)", drop=True))
 
     def metrics(self, xs: ElitistState, progress) -> dict[str, jax.Array]:
         return dict(reward_archive_size=xs.reward_archive.count, emitters=xs.emitters.active.sum(dtype=jnp.int32),
                     candidates=xs.candidates.valid.sum(dtype=jnp.int32), emitters_created=xs.counts.promoted,
                     emitters_terminated=xs.counts.terminated, explore_evaluations=progress.explore_evaluations,
-                    exploit_assigned=xs.counts.assigned)
+                    exploit_assigned=xs.counts.assigned, reward_archive_dropped=xs.reward_archive.dropped,
+                    candidates_dropped=xs.candidates.dropped, emitters_evicted=xs.counts.evicted)

@@ -26,6 +26,7 @@ class Field:
     name: str
     doc: str
     per_area: bool = False
+    drop: bool = False  # counts what a full fixed-capacity buffer had to drop (reported in summary.json)
 
 
 @jax.tree_util.register_pytree_node_class
@@ -69,6 +70,17 @@ PROGRESS_FIELDS = (
     Field("max_reward", "best reward seen in each reward area (running maximum over all evaluations)", per_area=True),
     Field("rewarded", "evaluations that earned a reward in each area", per_area=True),
 )
+ARCHIVED_REWARD = Field("max_reward_archived", "best reward in each area among the archived genomes (novelty and "
+                        "reward archives: the thesis' definition)", per_area=True)
+
+
+def best_per_area(batches, n_areas: int):
+    """(A,) best reward per area over [(Individuals, mask)] (0 where none)."""
+    best = jnp.zeros((n_areas,), jnp.float32)
+    for ind, mask in batches:
+        in_area = (ind.area.reshape(-1)[:, None] == jnp.arange(n_areas)[None, :]) & mask.reshape(-1)[:, None]
+        best = jnp.maximum(best, jnp.max(jnp.where(in_area, ind.reward.reshape(-1)[:, None], 0.0), axis=0))
+    return best
 
 
 @flax.struct.dataclass
@@ -95,6 +107,11 @@ class Progress:
             evaluations=self.evaluations + n,
             explore_evaluations=self.explore_evaluations + (n if exploration else 0),
         )
+
+    def count(self, mask) -> "Progress":
+        """Count evaluations against the budget without recording what they found."""
+        n = mask.sum(dtype=jnp.int32)
+        return self.replace(evaluations=self.evaluations + n, explore_evaluations=self.explore_evaluations + n)
 
     def metrics(self) -> dict[str, jax.Array]:
         return dict(evaluations=self.evaluations, coverage=grid.coverage(self.coverage_grid),

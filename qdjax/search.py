@@ -40,7 +40,7 @@ from qdjax import selection as selection_lib
 from qdjax.config import Part, check_int, check_number, fail, per_backend, setting
 from qdjax.exploitation import Request
 from qdjax.individuals import Individuals, concat, take, zeros_like_batch
-from qdjax.metrics import PROGRESS_FIELDS, Field, Metrics, Progress, empty_progress
+from qdjax.metrics import ARCHIVED_REWARD, PROGRESS_FIELDS, Field, Metrics, Progress, best_per_area, empty_progress
 from qdjax.scheduler import EXPLOIT, EXPLORE, NONE
 from qdjax.task import Outcome, as_task, check_outcome, is_env, n_areas, outcome_shapes, pad_outcome
 
@@ -270,8 +270,11 @@ class Search:
         return Request(genomes, jnp.ones((self.pop_size,), bool), k_desc)
 
     def _absorb_init(self, s: SearchState, req: Request, population: Individuals) -> SearchState:
-        s = s.replace(key=jax.random.split(s.key, 3)[0], population=population,
-                      progress=s.progress.record(self.task, population, req.valid),
+        if self.exploitation.records_initial:
+            progress = s.progress.record(self.task, population, req.valid)
+        else:  # CMA-ME's initial genomes only seed its emitters: spent, not counted as found
+            progress = s.progress.count(req.valid)
+        s = s.replace(key=jax.random.split(s.key, 3)[0], population=population, progress=progress,
                       archive=self.archive_policy.add_initial(self.task, s.archive, population),
                       control=s.control.replace(phase=jnp.int32(STEP_START)))
         return self.exploitation.after_init(self, s, req.key)
@@ -461,11 +464,14 @@ class Search:
     def fields(self) -> tuple[Field, ...]:
         """What `metrics` holds, in order: assembled from the parts."""
         novelty_field = (Field("mean_novelty", "mean novelty of the population when selected"),) if self.needs_novelty else ()
-        return (PROGRESS_FIELDS + self.archive_policy.fields() + novelty_field + self.descriptor.fields()
-                + self.exploitation.fields() + self.scheduler.fields())
+        return (PROGRESS_FIELDS + (ARCHIVED_REWARD,) + self.archive_policy.fields() + novelty_field
+                + self.descriptor.fields() + self.exploitation.fields() + self.scheduler.fields())
 
     def metrics(self, s: SearchState) -> Metrics:
         values = dict(s.progress.metrics())
+        archived = [self.archive_policy.stored(s.archive)] + [(a.data, a.mask) for a in
+                                                               self.exploitation.archives(s.exploitation).values()]
+        values["max_reward_archived"] = best_per_area(archived, self.n_areas)
         values.update(self.archive_policy.metrics(self.task, s.archive))
         if self.needs_novelty:
             values["mean_novelty"] = s.novelty.mean()

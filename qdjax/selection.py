@@ -10,14 +10,14 @@ nsga2      NSGA-II (non-dominated sorting, crowding distance) on named objective
            novelty and reward, STAX on novelty and surprise)
 offspring  the offspring replace the population (random search, with `genome.Resample`)
 archive    parents drawn uniformly from the archive, no population of its own (MAP-Elites)
+keep       the population never changes (the authors' STAX-NT, whose population update archives)
 
 `criterion` is the single score that truncation and `archive.Best` rank by. All objectives are
 maximised. The multi-objective machinery works on padded arrays with a mask: masked-out entries
-neither dominate nor are dominated, get the worst rank and are selected last. The crowding
-distance is Deb et al.'s (2002): within each front, per objective, the normalised gap between a
-point's two neighbours (the front's extreme points get +inf). The authors' code used a variant
-that mixes sorted and unsorted indices and normalises by the whole population's range; it is not
-reproduced.
+neither dominate nor are dominated, get the worst rank and are selected last. NSGA-II's crowding
+distance is by default the authors' variant (`authors_crowding_distance`: it mixes sorted and
+unsorted positions within a front and normalises by the whole population's range, as their STAX
+code does); Deb et al.'s (2002) textbook one is `crowding=deb`.
 """
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from qdjax.config import Part, check_number, check_int, fail, setting
+from qdjax.config import Part, check_choice, check_int, check_number, fail, setting
 
 
 def dominance(objectives, mask):
@@ -75,13 +75,74 @@ def crowding_distance(objectives, ranks, mask):
     return jnp.where(mask, distance, 0.0)
 
 
-def nsga2_select(objectives, mask, n: int):
-    """Indices of the n survivors of NSGA-II: whole fronts in order, the last one filled by
-    decreasing crowding distance. Returns (indices, valid)."""
-    ranks = pareto_ranks(objectives, mask)
-    crowd = crowding_distance(objectives, ranks, mask)
-    order = jnp.lexsort((-crowd, ranks))
-    idx = order[:n]
+def pareto_fronts(objectives, mask):
+    """Front index of every point and its position within its front, in the order the
+    authors' fast non-dominated sort lists a front: the first front by index; a later front
+    in the order its members are reached, i.e. by (position of their last dominator in the
+    front before, index). Masked-out points get rank and position N."""
+    n = objectives.shape[0]
+    dom = dominance(objectives, mask)
+    index = jnp.arange(n)
+    first = mask & ~jnp.any(dom, axis=0)
+    ranks = jnp.where(first, 0, n).astype(jnp.int32)
+    positions = jnp.where(first, jnp.cumsum(first) - 1, n).astype(jnp.int32)
+
+    def body(carry):
+        ranks, positions, r = carry
+        remaining = mask & (ranks == n)
+        front = remaining & ~jnp.any(dom & remaining[:, None], axis=0)
+        last = jnp.max(jnp.where(dom & (ranks == r)[:, None], positions[:, None], -1), axis=0)
+        order = jnp.argsort(jnp.where(front, last * n + index, n * n + index))
+        within = jnp.zeros((n,), jnp.int32).at[order].set(jnp.arange(n, dtype=jnp.int32))
+        return (jnp.where(front, r + 1, ranks), jnp.where(front, within, positions), r + 1)
+
+    ranks, positions, _ = jax.lax.while_loop(lambda c: jnp.any(mask & (c[0] == n)), body,
+                                             (ranks, positions, jnp.int32(0)))
+    return ranks, positions
+
+
+def authors_crowding_distance(objectives, ranks, positions, mask):
+    """The authors' crowding distance (STAX core/evolvers/utils.py): within a front, the
+    distance of the member at position k (in front order) is the sum over objectives of the gap
+    between the neighbours of the k-th member in *sorted* order (by value, then index),
+    normalised by the objective's range over the whole (masked) population; the first and the
+    last members in front order get +inf, and so does every member when a range is zero. It
+    mixes sorted and unsorted positions; reproduced as written, since it made the figures."""
+    n, k = objectives.shape
+    index = jnp.arange(n)
+    size = jax.ops.segment_sum(mask.astype(jnp.int32), jnp.where(mask, ranks, n), num_segments=n + 1)
+    start = jnp.cumsum(size) - size  # first sorted slot of each front
+    inner = mask & (positions > 0) & (positions < size[jnp.minimum(ranks, n)] - 1)
+    distance = jnp.zeros((n,), jnp.float32)
+    for d in range(k):
+        v = objectives[:, d]
+        span = jnp.max(jnp.where(mask, v, -jnp.inf)) - jnp.min(jnp.where(mask, v, jnp.inf))
+        order = jnp.lexsort((index, jnp.where(mask, v, jnp.inf), ranks))  # front, value, index
+        slot = start[jnp.minimum(ranks, n)] + positions
+        ahead = v[order[jnp.clip(slot + 1, 0, n - 1)]]
+        behind = v[order[jnp.clip(slot - 1, 0, n - 1)]]
+        distance = distance + jnp.where(span > 0, (ahead - behind) / jnp.where(span > 0, span, 1.0), jnp.inf)
+    return jnp.where(inner, distance, jnp.where(mask, jnp.inf, 0.0))
+
+
+def nsga2_select(objectives, mask, n: int, crowding: str = "authors"):
+    """Indices of the n survivors of NSGA-II: whole fronts in order, the first front that does
+    not fit filled by decreasing crowding distance — the authors' variant (in their order:
+    fronts in front order, the last one's picks by distance, ties to the later position) or
+    Deb's (`crowding="deb"`). Returns (indices, valid)."""
+    if crowding == "deb":
+        ranks = pareto_ranks(objectives, mask)
+        crowd = crowding_distance(objectives, ranks, mask)
+        idx = jnp.lexsort((-crowd, ranks))[:n]
+        return idx, mask[idx]
+    ranks, positions = pareto_fronts(objectives, mask)
+    crowd = authors_crowding_distance(objectives, ranks, positions, mask)
+    size = jax.ops.segment_sum(mask.astype(jnp.int32), jnp.where(mask, ranks, n), num_segments=n + 1)
+    partial = jnp.argmax(jnp.cumsum(size) > n)  # the first front that does not fit whole
+    last = ranks == partial
+    second = jnp.where(last, -crowd, positions.astype(jnp.float32))
+    third = jnp.where(last, -positions, 0)
+    idx = jnp.lexsort((third, second, ranks))[:n]
     return idx, mask[idx]
 
 
@@ -156,6 +217,7 @@ class NSGA2(Selection):
     kind = "nsga2"
     summary = "NSGA-II on named objectives (MOO-NR: novelty, reward; STAX: novelty, surprise)"
     objectives: tuple[str, ...] = setting(("novelty", "reward"), "objectives, maximised: " + ", ".join(OBJECTIVES))
+    crowding: str = setting("authors", "crowding distance: authors (their variant, which made the figures) or deb")
 
     @property
     def needs_surprise(self) -> bool:  # type: ignore[override]
@@ -164,9 +226,11 @@ class NSGA2(Selection):
     def validate(self, name: str) -> None:
         if len(self.objectives) < 1 or any(o not in OBJECTIVES for o in self.objectives):
             fail(f"{name}.objectives", ",".join(self.objectives), f"must be a list of {', '.join(OBJECTIVES)}")
+        check_choice(f"{name}.crowding", self.crowding, ("authors", "deb"))
 
     def survivors(self, scores: Scores, criterion, mask, n: int):
-        return nsga2_select(jnp.stack([getattr(scores, o) for o in self.objectives], -1), mask, n)[0]
+        objectives = jnp.stack([getattr(scores, o) for o in self.objectives], -1)
+        return nsga2_select(objectives, mask, n, self.crowding)[0]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -193,3 +257,13 @@ class FromArchive(Selection):
 
     def survivors(self, scores: Scores, criterion, mask, n: int):
         return jnp.arange(n)  # the population is unused: it stays as it was
+
+
+@dataclasses.dataclass(frozen=True)
+class Keep(Selection):
+    kind = "keep"
+    summary = "nobody is replaced: every generation breeds from the initial population (the authors' STAX-NT)"
+    needs_novelty = False
+
+    def survivors(self, scores: Scores, criterion, mask, n: int):
+        return jnp.arange(n)

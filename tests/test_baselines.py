@@ -95,3 +95,39 @@ def test_moo_nr_survivors_are_the_nsga2_selection(point):
     idx, _ = nsga2_select(jnp.stack([nov, union_r], -1), jnp.ones(60, bool), 20)
     assert {tuple(np.round(x, 5)) for x in np.asarray(union_d[idx])} == \
         {tuple(np.round(x, 5)) for x in np.asarray(new.population.descriptor)}
+
+
+def test_cma_me_advances_the_emitter_that_stored_fewest(point):
+    """As the authors' np.argmin over `stored`: the fewest stored, the lowest index among equals;
+    only that emitter's CMA-ES and count change in the iteration."""
+    algo = qdjax.make("cma_me", point, budget=2000, generation={"population": 4})
+    s = jax.jit(algo.init)(jax.random.key(0))
+    s = s.replace(exploitation=s.exploitation.replace(stored=jnp.array([3, 1, 1, 5], jnp.int32)))
+    req = jax.jit(lambda s: algo.exploitation.request(algo, s, 0))(s)
+    assert np.asarray(req.aux[0]).tolist() == [1] and req.genomes.shape == (1, 6, 3)
+    new, _ = jax.jit(algo.step)(s)
+    before, after = np.asarray(s.exploitation.cma.mean), np.asarray(new.exploitation.cma.mean)
+    np.testing.assert_array_equal(np.delete(after, 1, axis=0), np.delete(before, 1, axis=0))
+    assert int(new.exploitation.stored[1]) != 1 or not np.allclose(after[1], before[1])
+    assert int(new.progress.evaluations) == int(s.progress.evaluations) + 6
+
+
+def test_cma_me_resamples_out_of_bounds_genomes_as_the_cmaes_package(point):
+    """With a step size wide enough that most samples leave [-5, 5], `resample` redraws them (few
+    end exactly on a bound), `clip` piles them on the bounds."""
+    on_bound = {}
+    for bounds in ("resample", "clip"):
+        algo = qdjax.make("cma_me", point, budget=2000, generation={"population": 4},
+                          exploitation={"sigma0": 6.0, "bounds": bounds, "parallel": 4})
+        s = jax.jit(algo.init)(jax.random.key(1))
+        g = np.asarray(jax.jit(lambda s: algo.exploitation.request(algo, s, 0))(s).genomes)
+        assert np.all(np.abs(g) <= 5.0)
+        on_bound[bounds] = float(np.mean(np.isclose(np.abs(g), 5.0)))
+    assert on_bound["resample"] < 0.02 < 0.1 < on_bound["clip"], on_bound
+
+
+def test_cma_me_counts_its_initial_genomes_but_does_not_record_them(point):
+    algo = qdjax.make("cma_me", point, budget=2000)
+    s = jax.jit(algo.init)(jax.random.key(0))
+    assert int(s.progress.evaluations) == 100 and not bool(s.progress.coverage_grid.any())
+    assert int(s.archive.count) == 0

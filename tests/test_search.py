@@ -155,7 +155,10 @@ def test_metrics_are_assembled_from_the_parts():
     assert {"mean_novelty", "archive_size", "coverage"} <= set(names(ns))
     m = jax.jit(serene.metrics)(jax.jit(serene.init)(jax.random.key(0)))
     assert list(m) == names(serene)
-    assert [f.name for f in serene.fields if f.per_area] == ["max_reward", "rewarded", "exploit_assigned"]
+    assert [f.name for f in serene.fields if f.per_area] == ["max_reward", "rewarded", "max_reward_archived",
+                                                             "exploit_assigned"]
+    assert [f.name for f in serene.fields if f.drop] == ["archive_dropped", "reward_archive_dropped",
+                                                         "candidates_dropped", "emitters_evicted"]
     with pytest.raises(AttributeError, match="these metrics have no 'ae_loss'"):
         _ = m.ae_loss
 

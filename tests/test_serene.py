@@ -10,7 +10,6 @@ import pytest
 
 import envs
 import qdjax
-from qdjax import elitist
 from qdjax.run import run_search
 
 # lambda = 40: 3 generations per chunk
@@ -156,17 +155,28 @@ def test_serene_on_curling_exploits_without_losing_exploration():
 
 
 def test_automatic_settings_follow_the_backend(point, monkeypatch):
-    """unroll=0 and parallel_emitters=0 pick the thesis' serial values on a CPU; on an
-    accelerator, the batched emitters and the env's own unroll (1 where it declares none: Curling
-    and the point env; 4 for HardMaze). Explicit values are kept."""
+    """unroll=0 picks 1 on a CPU and, elsewhere, the env's own unroll (1 where it declares none:
+    Curling and the point env; 4 for HardMaze). Emitters run one at a time on every backend (the
+    thesis' schedule). Explicit values are kept."""
     maze, curling = envs.make_env("hardmaze"), envs.make_env("curling")
     unrolls = lambda: [qdjax.make(a, e, budget=2000).config.unroll for a, e in [("ns", maze), ("stax", curling)]]
     cpu = qdjax.make("serene", point, budget=2000, **SMALL).config
     assert (cpu.unroll, cpu.exploitation.parallel) == (1, 1) and unrolls() == [1, 1]
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     gpu = qdjax.make("serene", point, budget=2000, **SMALL).config
-    assert (gpu.unroll, gpu.exploitation.parallel) == (1, elitist.PARALLEL_ACCELERATOR)
+    assert (gpu.unroll, gpu.exploitation.parallel) == (1, 1)
     assert unrolls() == [4, 1]
     assert qdjax.make("serene", maze, budget=2000, **SMALL).config.unroll == 4
     kept = qdjax.make("serene", point, budget=2000, unroll=2, **with_(SMALL, exploitation={"parallel": 3})).config
     assert (kept.unroll, kept.exploitation.parallel) == (2, 3)
+
+
+def test_parallel_bootstraps_never_take_more_than_the_serial_rule():
+    """With E = 16 the first bootstrap batch of a chunk of 1000 takes as many candidates as the
+    one-at-a-time rule would (while more than 333 is left: 11 x 66), not min(16, 1000 // 66) = 15,
+    and leaves the rest of the chunk to the emitters."""
+    algo = qdjax.make("serene", envs.make_env("point2d"), 20000, exploitation={"parallel": 16})
+    x = algo.exploitation
+    serial = [int(x._serial_bootstraps(algo, jnp.int32(left))) for left in (1000, 400, 334, 333, 65)]
+    assert serial == [11, 2, 1, 0, 0]
+    assert sum(1 for j in range(16) if 1000 - j * 66 > 1000 / 3 and 1000 - j * 66 >= 66) == 11  # the rule itself
