@@ -9,6 +9,7 @@ and K states sampled along the way, never whole trajectories.
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, ClassVar, Protocol
 
 import flax.struct
@@ -78,14 +79,34 @@ class Rollout:
     points: jax.Array
     render_states: jax.Array
     steps: jax.Array
+    signature: jax.Array | None = None  # (B, n) the path signature, when asked for
 
 
-def sample_indices(episode_length: int, n_samples: int) -> tuple[int, ...]:
-    """Trajectory indices ceil(linspace(0, T-1, K+1)[1:]) of STAX; index i is the state after i+1
-    steps, so the last sample is always the final state."""
+@dataclasses.dataclass(frozen=True)
+class PathSignature:
+    """The truncated signature (`qdjax.signatures`) of the path of ground-truth descriptors
+    after each step (the initial state excluded, as the authors' observation functions do),
+    accumulated inside the rollout: S <- S (x) exp(dx) at every step, so no trajectory is stored.
+    `time` adds the authors' time channel, linspace(0, T + 1, T) / T over the T observations (so
+    0 .. (T + 1) / T); after an early end every increment is zero, the time channel's too (the
+    authors' shorter trajectory would spread its time channel over fewer steps instead). `log`
+    gives the log-signature in the Lyndon basis."""
+
+    depth: int
+    time: bool = False
+    log: bool = False
+
+
+def sample_indices(episode_length: int, n_samples: int, rounding: str = "ceil") -> tuple[int, ...]:
+    """Trajectory indices round(linspace(0, T-1, K+1)[1:]); index i is the state after i+1
+    steps, so the last sample is always the final state. STAX's frames round up (ceil); the
+    authors' NS_multi truncates (`linspace(..., dtype=int)`, floor)."""
     if n_samples < 1:
         raise ValueError(f"n_samples={n_samples}: need at least 1")
-    idx = np.ceil(np.linspace(0, episode_length - 1, n_samples + 1)[1:]).astype(int)
+    if rounding not in ("ceil", "floor"):
+        raise ValueError(f"rounding={rounding!r}: must be ceil or floor")
+    at = np.linspace(0, episode_length - 1, n_samples + 1)[1:]
+    idx = (np.ceil(at) if rounding == "ceil" else np.floor(at)).astype(int)
     return tuple(int(i) for i in idx)
 
 
@@ -113,15 +134,20 @@ def _segment_runs(indices: tuple[int, ...]) -> list[tuple[int, int]]:
     return runs
 
 
-def rollout(env: Env, genome, n_samples: int = 1, with_render: bool = False, unroll: int = 1):
-    """One episode of one genome; `evaluate` is its vmap. Returns an unbatched Rollout."""
+def rollout(env: Env, genome, n_samples: int = 1, with_render: bool = False, unroll: int = 1,
+            rounding: str = "ceil", indices: tuple[int, ...] | None = None, signature: PathSignature | None = None):
+    """One episode of one genome; `evaluate` is its vmap. Returns an unbatched Rollout. The K
+    samples are taken at `sample_indices(T, n_samples, rounding)`, or at explicit `indices`."""
     params = env.controller.decode(genome)
-    indices = sample_indices(env.episode_length, n_samples)
+    if indices is None:
+        indices = sample_indices(env.episode_length, n_samples, rounding)
+    track = _SignatureTrack(env, signature) if signature is not None else None
 
     def one_step(carry, _):
-        state, t, steps = carry
+        state, t, steps, sig = carry
         action = env.controller(params, env.observe(state), t)
         new = env.step(state, action, t)
+        finished = jnp.bool_(False)
         if env.can_terminate:
             # A finished episode stands still: later samples and the reward see its last state.
             finished = env.done(state)
@@ -129,19 +155,22 @@ def rollout(env: Env, genome, n_samples: int = 1, with_render: bool = False, unr
             steps = steps + (~finished).astype(jnp.int32)
         else:
             steps = steps + 1
-        return (new, t + 1, steps), None
+        if track is not None:
+            sig = track.update(sig, env.descriptor(new), (t > 0) & ~finished)
+        return (new, t + 1, steps, sig), None
 
     def segment(carry, length):
-        carry, _ = jax.lax.scan(one_step, carry, None, length=length, unroll=min(unroll, length))
+        carry, _ = jax.lax.scan(one_step, carry, None, length=length, unroll=max(1, min(unroll, length)))
         state = carry[0]
         rs = env.render_state(state) if with_render else jnp.zeros((0,), jnp.float32)
         return carry, (env.descriptor(state), rs)
 
-    carry = (env.reset(), jnp.int32(0), jnp.int32(0))
+    state0 = env.reset()
+    carry = (state0, jnp.int32(0), jnp.int32(0), track.init(env.descriptor(state0)) if track else None)
     points, render_states = [], []
     # Equal gaps between samples share one compiled loop (a scan over segments); the rest get
     # their own. Either way nothing per time step is stored.
-    for length, repeats in _segment_runs(indices):
+    for length, repeats in _segment_runs(tuple(indices)):
         if repeats == 1:
             carry, (p, rs) = segment(carry, length)
             points.append(p[None])
@@ -150,7 +179,7 @@ def rollout(env: Env, genome, n_samples: int = 1, with_render: bool = False, unr
             carry, (p, rs) = jax.lax.scan(lambda c, _: segment(c, length), carry, None, length=repeats)
             points.append(p)
             render_states.append(rs)
-    state, _, steps = carry
+    state, _, steps, sig = carry
     reward, area = env.reward(state)
     return Rollout(
         descriptor=env.descriptor(state),
@@ -159,7 +188,38 @@ def rollout(env: Env, genome, n_samples: int = 1, with_render: bool = False, unr
         points=jnp.concatenate(points),
         render_states=jnp.concatenate(render_states),
         steps=steps,
+        signature=track.finish(sig) if track else None,
     )
+
+
+class _SignatureTrack:
+    """The online signature of a rollout: the levels and the last path point in the scan carry."""
+
+    def __init__(self, env: Env, spec: PathSignature):
+        from qdjax import signatures  # the mathematics lives with the descriptor spaces
+
+        self.sg, self.spec = signatures, spec
+        self.dim = len(env.descriptor_low) + int(spec.time)
+        t = env.episode_length
+        self.dt = (t + 1) / ((t - 1) * t) if t > 1 else 0.0  # linspace(0, T + 1, T)[1] / T
+
+    def init(self, start_point):
+        return self.sg.signature_init(self.dim, self.spec.depth), start_point
+
+    def update(self, carry, point, active):
+        """One more path point; `active` False (the first point, or after the end) adds nothing."""
+        levels, prev = carry
+        increment = point - prev
+        if self.spec.time:
+            increment = jnp.concatenate([increment, jnp.full((1,), self.dt, increment.dtype)])
+        increment = jnp.where(active, increment, 0.0)
+        return self.sg.signature_update(levels, increment, self.spec.depth), point
+
+    def finish(self, carry):
+        levels, _ = carry
+        if self.spec.log:
+            return self.sg.signature_to_log(levels, self.spec.depth)
+        return self.sg.signature_flatten(levels)
 
 
 def accelerator_unroll(env: Env) -> int:
@@ -167,9 +227,11 @@ def accelerator_unroll(env: Env) -> int:
     return int(getattr(env, "accelerator_unroll", 1))
 
 
-def evaluate(env: Env, genomes, n_samples: int = 1, with_render: bool = False, unroll: int = 1) -> Rollout:
+def evaluate(env: Env, genomes, n_samples: int = 1, with_render: bool = False, unroll: int = 1,
+             rounding: str = "ceil", indices: tuple[int, ...] | None = None,
+             signature: PathSignature | None = None) -> Rollout:
     """Roll out a batch of genomes (B, genome_size) in one call; jit it or call it inside a jitted step."""
-    return jax.vmap(lambda g: rollout(env, g, n_samples, with_render, unroll))(genomes)
+    return jax.vmap(lambda g: rollout(env, g, n_samples, with_render, unroll, rounding, indices, signature))(genomes)
 
 
 def render_frames(env: Env, render_states):

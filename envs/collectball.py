@@ -141,6 +141,7 @@ class CollectBall:
     light_scale: ClassVar[float] = WORLD_SIZE * math.sqrt(2.0)
     descriptor_low: ClassVar[tuple[float, float]] = (0.0, 0.0)
     descriptor_high: ClassVar[tuple[float, float]] = (1.0, 1.0)
+    reward_name: ClassVar[str] = "balls collected"  # what the plots call the reward
     #: The basket, as the one reward area generic metrics see; the reward itself is a count.
     reward_centers: ClassVar[np.ndarray] = np.array([[100.0, 500.0]], np.float32)
     reward_radii: ClassVar[np.ndarray] = np.array([10.0], np.float32)

@@ -15,12 +15,12 @@ from typing import Any
 from qdjax import config as config_lib
 from qdjax.archive import Best, Grid, Random
 from qdjax.cma import CMAEmitters
-from qdjax.descriptors import GenomeDescriptor, GroundTruth, Learned, MultiPoint, RandomDescriptor
+from qdjax.descriptors import GenomeDescriptor, GroundTruth, Learned, MultiPoint, RandomDescriptor, Signature
 from qdjax.elitist import ElitistEmitters
 from qdjax.genome import Gaussian, Resample
 from qdjax.scheduler import Alternating, EveryGeneration, ExploitOnly
 from qdjax.search import Search, SearchConfig, Sizes
-from qdjax.selection import NSGA2, Alternate, FromArchive, Novelty, Offspring, Surprise
+from qdjax.selection import NSGA2, Alternate, FromArchive, Keep, Novelty, Offspring, Surprise
 
 NS = SearchConfig(descriptor=GroundTruth(), selection=Novelty(), archive=Random(per_generation=5),
                   scheduler=EveryGeneration())
@@ -43,7 +43,14 @@ SERENE = dataclasses.replace(NS, exploitation=ElitistEmitters(), scheduler=Alter
 STAX_SPACE = Learned(autoencoder="stax", frames=5, schedule="growing", unit="chunk", epochs=100, validation=0.2,
                      data=("archive", "reward_archive", "population", "offspring"))
 STAX = dataclasses.replace(SERENE, descriptor=STAX_SPACE, selection=NSGA2(objectives=("novelty", "surprise")))
-STAX_ALT = dataclasses.replace(STAX, selection=Alternate(warmup=30))
+# STAX-ALT alternates as TAXONS does, but without TAXONS' warm-up (the authors' code).
+STAX_ALT = dataclasses.replace(STAX, selection=Alternate(warmup=0))
+# STAX-NT as the authors' code ran it (STAX serene_taxons.py STAX_NT): its population update
+# archives a second time instead, so the population stays the initial one and 2 x 5 random
+# offspring are archived per generation (the thesis text: STAX with an untrained autoencoder,
+# `--set selection=nsga2 --set selection.objectives=novelty,surprise --set archive.per_generation=5`).
+STAX_NT = dataclasses.replace(STAX, descriptor=dataclasses.replace(STAX_SPACE, train=False), selection=Keep(),
+                              archive=Random(per_generation=10))
 SINGLE = dataclasses.replace(STAX_SPACE, frames=1)
 
 
@@ -63,6 +70,18 @@ REGISTRY: dict[str, Entry] = {e.name: e for e in [
     _e("ns", "NS", "Novelty Search on the ground-truth descriptor (final position)", NS),
     _e("ns_multi", "NS_multi", "NS on 5 ground-truth points along the trajectory",
        dataclasses.replace(NS, descriptor=MultiPoint(points=5))),
+    _e("sign", "SIGN", "NS on the depth-5 signature of the trajectory (62 numbers in 2-D)",
+       dataclasses.replace(NS, descriptor=Signature(depth=5))),
+    _e("time_sign", "TIME-SIGN", "NS on the depth-5 signature of the trajectory with a time channel (363 in 2-D)",
+       dataclasses.replace(NS, descriptor=Signature(depth=5, time=True))),
+    _e("sign_k2", "SIGN_K2", "NS on the depth-2 signature of the trajectory (6 numbers in 2-D)",
+       dataclasses.replace(NS, descriptor=Signature(depth=2))),
+    _e("time_sign_k2", "TIME-SIGN_K2", "NS on the depth-2 signature with a time channel (12 numbers in 2-D)",
+       dataclasses.replace(NS, descriptor=Signature(depth=2, time=True))),
+    _e("log_sign", "LOG-SIGN", "NS on the depth-5 log-signature of the trajectory (the authors' logsign_bd)",
+       dataclasses.replace(NS, descriptor=Signature(depth=5, log=True))),
+    _e("time_log_sign", "TIME-LOG-SIGN", "NS on the depth-5 log-signature with a time channel (time_logsign_bd)",
+       dataclasses.replace(NS, descriptor=Signature(depth=5, time=True, log=True))),
     _e("pns", "PNS", "NS with the genome as descriptor", dataclasses.replace(NS, descriptor=GenomeDescriptor())),
     _e("rns", "RNS", "NS with a random 10-D descriptor per genome",
        dataclasses.replace(NS, descriptor=RandomDescriptor(dim=10))),
@@ -90,10 +109,9 @@ REGISTRY: dict[str, Entry] = {e.name: e for e in [
        STAX_ALT),
     _e("stax_alt_single", "STAX-ALT_single", "STAX-ALT with the final frame only",
        dataclasses.replace(STAX_ALT, descriptor=SINGLE)),
-    _e("stax_nt", "STAX-NT", "STAX with an untrained, random autoencoder",
-       dataclasses.replace(STAX, descriptor=dataclasses.replace(STAX_SPACE, train=False))),
-    _e("stax_nt_reset", "STAX-NT_reset", "STAX re-randomising its untrained autoencoder at each training time",
-       dataclasses.replace(STAX, descriptor=dataclasses.replace(STAX_SPACE, train=False, reset=True))),
+    _e("stax_nt", "STAX-NT", "STAX with an untrained, random autoencoder (as the authors' code ran it)", STAX_NT),
+    _e("stax_nt_reset", "STAX-NT_reset", "STAX-NT re-randomising its untrained autoencoder at each training time",
+       dataclasses.replace(STAX_NT, descriptor=dataclasses.replace(STAX_SPACE, train=False, reset=True))),
     _e("stax_reset", "STAX_reset", "STAX re-initialising its autoencoder before each training",
        dataclasses.replace(STAX, descriptor=dataclasses.replace(STAX_SPACE, reset=True))),
 ]}

@@ -4,6 +4,7 @@ ground_truth  the task's hand-designed descriptor of the final state (NS)
 multi_point   the ground-truth descriptor at K = `points` times, concatenated (NS_multi)
 genome        the genome itself (PNS)
 random        a uniform [0, 1)^dim vector per evaluation, drawn once per genome (RNS)
+signature     the truncated signature of the trajectory, accumulated inside the rollout (SIGN, TIME-SIGN)
 learned       autoencoder codes of rendered frames (TAXONS, STAX), trained during the search
 
 A space says what it `needs` from an evaluation (`qdjax.task.Needs`), its `size`, and
@@ -24,7 +25,8 @@ from qdjax import autoencoder as ae_lib
 from qdjax import learned
 from qdjax.config import Part, check_choice, check_int, check_number, fail, setting
 from qdjax.metrics import Field
-from qdjax.task import Needs
+from envs.base import PathSignature
+from qdjax.task import Needs, signature_terms
 
 
 class DescriptorSpace(Part):
@@ -65,13 +67,15 @@ class GroundTruth(DescriptorSpace):
 class MultiPoint(DescriptorSpace):
     kind = "multi_point"
     summary = "the ground-truth descriptor at K times along the trajectory, concatenated (NS_multi)"
-    points: int = setting(5, "sample times ceil(linspace(0, T-1, K+1)[1:]); the last is the final state")
+    points: int = setting(5, "K, sample times round(linspace(0, T-1, K+1)[1:]); the last is the final state")
+    rounding: str = setting("floor", "floor (the authors' NS_multi) or ceil (STAX's frame times)")
 
     def validate(self, name: str) -> None:
         check_int(f"{name}.points", self.points, 1)
+        check_choice(f"{name}.rounding", self.rounding, ("floor", "ceil"))
 
     def needs(self) -> Needs:
-        return Needs(points=self.points)
+        return Needs(points=self.points, rounding=self.rounding)
 
     def size(self, task) -> int:
         return len(task.descriptor_low) * self.points
@@ -106,6 +110,30 @@ class RandomDescriptor(DescriptorSpace):
 
     def describe(self, task, state, key, genomes, outcome):
         return jax.random.uniform(key, (genomes.shape[0], self.dim), jnp.float32), None
+
+
+@dataclasses.dataclass(frozen=True)
+class Signature(DescriptorSpace):
+    kind = "signature"
+    summary = "the truncated path signature of the ground-truth trajectory (SIGN, TIME-SIGN), online in the rollout"
+    depth: int = setting(5, "K, the truncation depth (5 in the thesis; 2 for the _K2 variants)")
+    time: bool = setting(False, "add the authors' time channel (TIME-SIGN)")
+    log: bool = setting(False, "the log-signature in the Lyndon basis instead (the authors' logsign variants)")
+
+    def validate(self, name: str) -> None:
+        check_int(f"{name}.depth", self.depth, 1, 8)
+        for flag in ("time", "log"):
+            if not isinstance(getattr(self, flag), bool):
+                fail(f"{name}.{flag}", getattr(self, flag), "must be true or false")
+
+    def needs(self) -> Needs:
+        return Needs(signature=PathSignature(self.depth, self.time, self.log))
+
+    def size(self, task) -> int:
+        return signature_terms(task, self.needs())
+
+    def describe(self, task, state, key, genomes, outcome):
+        return outcome.signature, None
 
 
 #: The sets of stored genomes a learned space can train on.

@@ -82,18 +82,24 @@ def _mean_std_curve(ax, x, y, label, color=None):
     ax.fill_between(x, mean - std, mean + std, alpha=0.15, color=line.get_color())
 
 
-def reward_figure(history_arrays: dict[str, np.ndarray], title: str):
-    """Best reward per area against evaluations, mean +- std over seeds."""
+def reward_figure(history_arrays: dict[str, np.ndarray], title: str, reward_name: str = "max reward"):
+    """Best reward per area against evaluations, mean +- std over seeds: among the archived
+    genomes (the thesis' definition) and over all evaluations (the running maximum)."""
     plt = _pyplot()
     ev, best = history_arrays["evaluations"], history_arrays["max_reward"]
+    archived = history_arrays.get("max_reward_archived")
     n_areas = best.shape[2]
     fig, axes = plt.subplots(1, n_areas, figsize=(4 * n_areas, 3.2), squeeze=False)
     for a in range(n_areas):
         ax = axes[0, a]
-        _mean_std_curve(ax, ev.mean(0), best[:, :, a], f"area {a}")
-        ax.set_ylim(-0.02, 1.02)
+        if archived is not None:
+            _mean_std_curve(ax, ev.mean(0), archived[:, :, a], "archived (thesis)")
+        _mean_std_curve(ax, ev.mean(0), best[:, :, a], "all evaluations")
+        ax.legend(fontsize=7, loc="lower right")
+        if best.max() <= 1.0:
+            ax.set_ylim(-0.02, 1.02)
         ax.set_xlabel("evaluations")
-        ax.set_ylabel("max reward")
+        ax.set_ylabel(reward_name)
         ax.set_title(f"reward area {a}", fontsize=9)
         ax.grid(alpha=0.3)
     fig.suptitle(title, fontsize=10)
@@ -129,6 +135,28 @@ def budget_split_figure(history_arrays: dict[str, np.ndarray], seeds, title: str
     return fig
 
 
+def time_coverage_figure(curves: dict[int, np.ndarray], title: str):
+    """Coverage against the fraction of the trajectory, one line per generation (mean +- std
+    over seeds: curves {generation: (seeds, times)})."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for g, c in sorted(curves.items()):
+        _mean_std_curve(ax, np.linspace(0.0, 1.0, c.shape[1]), c, f"generation {g}")
+    ax.set_xlabel("fraction of the trajectory")
+    ax.set_ylabel("archive coverage (%)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return fig
+
+
+def save_time_coverage(path: Path, curves: dict[int, np.ndarray], title: str) -> None:
+    plt = _pyplot()
+    fig = time_coverage_figure(curves, title)
+    _save(fig, path)
+    plt.close(fig)
+
+
 def save_reconstructions(path: Path, frames, reconstructions, title: str) -> None:
     """Frames (top row) above the autoencoder's reconstructions (bottom row)."""
     plt = _pyplot()
@@ -150,7 +178,8 @@ def write_run_plots(out: Path, env, config: dict, history, archives: dict[str, l
     plt = _pyplot()
     title = f"{config['algo']} on {config['env']}, budget {config['budget']}"
     written = []
-    for name, fig in [("rewards.png", reward_figure(history.arrays, title)),
+    reward_name = "max " + getattr(env, "reward_name", "reward")
+    for name, fig in [("rewards.png", reward_figure(history.arrays, title, reward_name)),
                       ("budget_split.png", budget_split_figure(history.arrays, config["seeds"], title))]:
         _save(fig, out / name)
         plt.close(fig)

@@ -306,6 +306,31 @@ def learned_analysis(out: Path, algo, state, archive, seeds, plots: bool) -> dic
     return result
 
 
+def time_coverage_analysis(out: Path, env, algo, archive, history: History, seeds, plots: bool) -> list[str]:
+    """time_coverage.csv (and .png): coverage of the novelty archive along the trajectory at the
+    chosen generations (the Signatures chapter), for append-only archives of an environment."""
+    if archive is None or algo.archive_policy.kind not in ("random", "best") or not hasattr(env, "episode_length"):
+        return []
+    h = history.arrays
+    rows, curves = [], {}
+    for i, seed in enumerate(seeds):
+        counts = analysis.archive_counts(h["evaluations"][i], h["archive_size"][i], algo.pop_size, algo.offspring_size)
+        genomes = np.asarray(archive.data.genome)[i]
+        for g, cov in analysis.time_coverage(env, genomes, counts).items():
+            curves.setdefault(g, []).append(cov)
+            ts = np.linspace(0.0, 1.0, len(cov))
+            rows += [[seed, g, algo.pop_size + g * algo.offspring_size, f"{t:.4f}", f"{c:.4f}"] for t, c in zip(ts, cov)]
+    qio.write_csv(out / "time_coverage.csv", ["seed", "generation", "evaluations", "t", "coverage"], rows)
+    files = ["time_coverage.csv"]
+    if plots:
+        from qdjax import plots as qplots
+
+        qplots.save_time_coverage(out / "time_coverage.png", {g: np.stack(c) for g, c in curves.items()},
+                                  f"{algo.name} on {env.name}: coverage along the trajectory")
+        files.append("time_coverage.png")
+    return files
+
+
 def write_results(out: Path, env, algo, config, state, history: History, wall: float, compile_seconds: float, plots: bool):
     seeds = config["seeds"]
     n_areas = len(env.reward_radii)
@@ -326,6 +351,7 @@ def write_results(out: Path, env, algo, config, state, history: History, wall: f
                                                                    for n, a in archives.items()})
     learned = learned_analysis(out, algo, state, archives.get("archive"), seeds, plots)
     files += learned.pop("files", [])
+    files += time_coverage_analysis(out, env, algo, archives.get("archive"), history, seeds, plots)
     evaluations = h["evaluations"][:, -1]
     rewarded = h["rewarded"][:, -1]  # (S, A)
     split = {"none": [round(float(1 - r.sum() / e), 6) for r, e in zip(rewarded, evaluations)]}
@@ -341,6 +367,9 @@ def write_results(out: Path, env, algo, config, state, history: History, wall: f
         "evaluations": [int(e) for e in evaluations],
         "archive_size": [int(a) for a in h["archive_size"][:, -1]],
         "max_reward": {str(a): [round(float(r), 6) for r in h["max_reward"][:, -1, a]] for a in range(n_areas)},
+        "max_reward_archived": {str(a): [round(float(r), 6) for r in h["max_reward_archived"][:, -1, a]]
+                                for a in range(n_areas)},
+        "dropped": {f.name: [int(x) for x in h[f.name][:, -1]] for f in algo.fields if f.drop},
         "budget_split": split,
         **({"exploitation_split": {
             "exploration": [round(float(1 - a.sum() / e), 6) for a, e in zip(h["exploit_assigned"][:, -1], evaluations)],

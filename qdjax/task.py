@@ -37,6 +37,7 @@ class Outcome:
     area: Any  # (B,) int: the reward area that paid it, -1 for none
     points: Any = None  # (B, K, D) ground-truth descriptors at K times along the trajectory
     render_states: Any = None  # (B, K, R) what the K frames are drawn from (learned spaces)
+    signature: Any = None  # (B, n) the path signature of the trajectory (signature spaces)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +46,8 @@ class Needs:
 
     points: int = 0  # ground-truth points along the trajectory
     frames: int = 0  # render states of frames along the trajectory
+    rounding: str = "ceil"  # sample times round(linspace(0, T-1, K+1)[1:]): ceil (STAX) or floor (NS_multi)
+    signature: env_base.PathSignature | None = None  # the path signature, computed inside the rollout
 
     @property
     def samples(self) -> int:
@@ -93,9 +96,9 @@ class EnvTask:
 
     def evaluate(self, genomes, key=None) -> Outcome:
         r = env_base.evaluate(self.env, genomes, n_samples=self.needs.samples, with_render=self.needs.frames > 0,
-                              unroll=self.unroll)
+                              unroll=self.unroll, rounding=self.needs.rounding, signature=self.needs.signature)
         return Outcome(descriptor=r.descriptor, reward=r.reward, area=r.area, points=r.points,
-                       render_states=r.render_states if self.needs.frames else None)
+                       render_states=r.render_states if self.needs.frames else None, signature=r.signature)
 
 
 def is_env(obj) -> bool:
@@ -134,7 +137,18 @@ def outcome_shapes(task, needs: Needs) -> Outcome:
     return Outcome(
         descriptor=jnp.zeros((d,), jnp.float32), reward=jnp.float32(0), area=jnp.int32(-1),
         points=jnp.zeros((needs.points, d), jnp.float32) if needs.points else None,
-        render_states=jnp.zeros((needs.frames, task.render_state_size), jnp.float32) if needs.frames else None)
+        render_states=jnp.zeros((needs.frames, task.render_state_size), jnp.float32) if needs.frames else None,
+        signature=jnp.zeros((signature_terms(task, needs),), jnp.float32) if needs.signature else None)
+
+
+def signature_terms(task, needs: Needs) -> int:
+    """Numbers in the path signature the needs ask for (of the task's descriptor path)."""
+    from qdjax import signatures
+
+    spec = needs.signature
+    d = len(task.descriptor_low) + int(spec.time)
+    size = signatures.log_signature_size if spec.log else signatures.signature_size
+    return size(d, spec.depth)
 
 
 def check_outcome(task, needs: Needs, outcome: Outcome, n: int) -> Outcome:
@@ -148,6 +162,8 @@ def check_outcome(task, needs: Needs, outcome: Outcome, n: int) -> Outcome:
         expected["points"] = (n, needs.points, d)
     if needs.frames:
         expected["render_states"] = (n, needs.frames, task.render_state_size)
+    if needs.signature:
+        expected["signature"] = (n, signature_terms(task, needs))
     fields = {}
     for name, shape in expected.items():
         value = getattr(outcome, name)
