@@ -32,12 +32,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from throughput import timed  # noqa: E402  (this script's folder is on sys.path)
+
 import envs  # noqa: E402
 import qdjax  # noqa: E402
+from qdjax import checkpoint  # noqa: E402
 from qdjax import io as qio  # noqa: E402
 from qdjax.cli import split_settings  # noqa: E402
-from qdjax.run import Runner, device_name, load_checkpoint, save_checkpoint, use_compile_cache  # noqa: E402
-from throughput import timed  # noqa: E402  (this script's folder is on sys.path)
+from qdjax.run import History, Runner, device_name, use_compile_cache  # noqa: E402
 
 STEP_FIELDS = ("seconds", "evaluations", "explored", "exploited", "trained", "epochs", "stored")
 
@@ -137,11 +139,13 @@ def main(argv=None):
     work.mkdir(parents=True, exist_ok=True)
     out = Path(a.out) if a.out else Path(__file__).parent / "results" / f"stax_run_{a.env}_{jax.devices()[0].platform}.json"
 
+    run_config = {"algo": a.algo, "env": a.env, "budget": a.budget, "seed": a.seed, "settings": a.settings}
     runner = Runner(algo, [a.seed], chunk_steps=1)
     state, history = runner.init()
     segments, steps, before = [], [], 0.0
     if a.resume:
-        state, history, before = load_checkpoint(work / "checkpoint.npz", state)
+        state, arrays, before = checkpoint.load(work / "checkpoint.npz", state, run_config, qdjax.__version__)
+        history = History(arrays)
         saved = json.loads((work / "steps.json").read_text())
         segments, steps = saved["segments"], saved["steps"]
     compiled = runner._compile(state)
@@ -153,7 +157,8 @@ def main(argv=None):
 
     def save():
         segment["peak_memory_mib"] = peak_memory_mib()
-        save_checkpoint(work / "checkpoint.npz", state, history, before + time.perf_counter() - start)
+        checkpoint.save(work / "checkpoint.npz", state, history.arrays, before + time.perf_counter() - start, run_config,
+                        qdjax.__version__)
         qio.write_json(work / "steps.json", {"segments": segments, "steps": steps})
 
     last_save = time.perf_counter()

@@ -45,7 +45,13 @@ class Billiard(Curling):
     name: ClassVar[str] = "billiard"
     episode_length: int = 300
 
-    params: ClassVar[table.TableParams] = BILLIARD_TABLE
+    #: The table's fidelity choices (`envs/table.py: TableParams`), the authors' code by default.
+    wall_material: str = "default_fixture"
+    link_geometry: str = "box2d"
+    skin: str = "box2d"
+    arm: str = "kinematic"
+    link_impacts: str = "free_link"
+    table_base: ClassVar[table.TableParams] = BILLIARD_TABLE
     reward_centers: ClassVar[np.ndarray] = np.array([[-1.5, 1.5], [1.5, 1.5]], np.float32)
     reward_radii: ClassVar[np.ndarray] = np.array([0.4, 0.4], np.float32)
     can_terminate: ClassVar[bool] = True

@@ -33,7 +33,13 @@ class Curling:
     name: ClassVar[str] = "curling"
     episode_length: int = 500
 
-    params: ClassVar[table.TableParams] = table.TableParams()
+    #: The table's fidelity choices (`envs/table.py: TableParams`), the authors' code by default.
+    wall_material: str = "default_fixture"
+    link_geometry: str = "box2d"
+    skin: str = "box2d"
+    arm: str = "kinematic"
+    link_impacts: str = "free_link"
+    table_base: ClassVar[table.TableParams] = table.TableParams()
     controller: ClassVar[MLPController] = MLPController((6, 5, 5, 5, 2))
     descriptor_low: ClassVar[tuple[float, float]] = (-1.35, -1.35)
     descriptor_high: ClassVar[tuple[float, float]] = (1.35, 1.35)
@@ -49,6 +55,7 @@ class Curling:
     def __post_init__(self):
         if int(self.episode_length) < 1:
             raise ValueError(f"episode_length={self.episode_length}: must be >= 1")
+        object.__setattr__(self, "params", table.with_choices(self.table_base, self))
         object.__setattr__(self, "_background", self.background_image(64))
 
     def background_image(self, size: int = 300) -> np.ndarray:

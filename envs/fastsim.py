@@ -111,7 +111,7 @@ def contacts(robot: Robot, walls: Walls, pose: Pose):
     return jnp.any(touching, axis=0), jnp.any(left, axis=0), jnp.any(right, axis=0)
 
 
-def move(robot: Robot, walls: Walls, pose: Pose, action, pixels: "PixelWorld | None" = None):
+def move(robot: Robot, walls: Walls, pose: Pose, action, pixels: PixelWorld | None = None):
     """One control step: drive, then revert the position (keeping the heading) on collision.
     Collisions are tested against `walls` (the exact disk of `contacts`) or, given `pixels`, as
     libfastsim does on its bitmap (`pixel_contacts`).

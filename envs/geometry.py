@@ -33,7 +33,7 @@ class Walls:
     def __len__(self) -> int:
         return int(self.center.shape[0])
 
-    def __add__(self, other: "Walls") -> "Walls":
+    def __add__(self, other: Walls) -> Walls:
         return Walls(*(np.concatenate([a, b]) for a, b in zip(self.fields(), other.fields())))
 
     def fields(self) -> tuple[np.ndarray, ...]:

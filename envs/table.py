@@ -712,7 +712,7 @@ def _contact_setup(p, contacts, slots, pos, vel, w, inv_m, inv_i):
     """Box2D's InitializeVelocityConstraints: lever arms, normal / tangent masses (zero for a
     slot that is not touching) and the restitution bias (only above the 1 m/s threshold)."""
     setup = []
-    for (kind, idx), c in zip(slots, contacts):
+    for (kind, _idx), c in zip(slots, contacts):
         A, B, n = c["A"], c["B"], c["n"]
         rA = c["point"] - pos[A] if A is not None else jnp.zeros(2, jnp.float32)
         rB = c["point"] - pos[B]
@@ -1015,3 +1015,12 @@ def _ball_toi(p: TableParams, start, pos, ang, vel, w, inv_m, inv_i):
     tang = [tang[b] + h * free[b] * tw[b] for b in range(3)]
     pick = lambda a, b: [jnp.where(event, x, y) for x, y in zip(a, b)]
     return pick(tpos, pos), pick(tang, ang), pick(tvel, vel), pick(tw, w)
+
+
+#: The TableParams an environment exposes as its own parameters (`--set env.arm=dynamic`).
+CHOICES = ("wall_material", "link_geometry", "skin", "arm", "link_impacts")
+
+
+def with_choices(base: TableParams, env) -> TableParams:
+    """`base` with the environment's choices of CHOICES (validated by TableParams)."""
+    return dataclasses.replace(base, **{name: getattr(env, name) for name in CHOICES})

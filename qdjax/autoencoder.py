@@ -18,7 +18,8 @@ call, with STAX's validation-based early stopping as an option.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import flax.linen as nn
 import flax.struct

@@ -16,9 +16,16 @@ from qdjax import algorithms
 from qdjax import config as config_lib
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with its errors as one `qdjax: error: ...` line (exit code 2)."""
+
+    def error(self, message: str):
+        self.exit(2, f"qdjax: error: {message} (see qdjax {'run ' if self.prog.endswith('run') else ''}--help)\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="qdjax", description="Quality-diversity search for sparse rewards, in JAX.")
-    sub = p.add_subparsers(dest="command", required=True)
+    p = _Parser(prog="qdjax", description="Quality-diversity search for sparse rewards, in JAX.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     sub.add_parser("list", help="list algorithms and environments")
     show = sub.add_parser("show", help="print an algorithm's composition and every setting with its default")
     show.add_argument("algo", help="algorithm name (see `qdjax list`)")
@@ -34,6 +41,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--overwrite", action="store_true", help="replace the results in a non-empty --out")
     r.add_argument("--resume", action="store_true", help="continue from --out's checkpoint")
     r.add_argument("--chunk", type=int, default=None, help="steps per compiled chunk (default: about 2%% of the run)")
+    r.add_argument("--checkpoint-every", type=float, default=60.0, metavar="SECONDS",
+                   help="write checkpoint.npz at least this often (default 60); SIGINT / SIGTERM also checkpoint")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     r.add_argument("--compile-cache", default=None, metavar="DIR",
@@ -64,6 +73,9 @@ def _show(name: str) -> None:
 def split_settings(algo: str, env_name: str, items: list[str]):
     """({dotted algorithm setting: text}, {env parameter: value}) from --set items, checked."""
     pairs = config_lib.parse_items(items)
+    for key in ("budget", "seeds", "out", "first-seed", "first_seed"):
+        if key in pairs:
+            raise ValueError(f"--set {key}=...: {key} is not a setting; use --{key.replace('_', '-')}")
     env_items = {k[len("env."):]: v for k, v in pairs.items() if k.startswith("env.")}
     algo_items = {k: v for k, v in pairs.items() if not k.startswith("env.")}
     if env_name not in envs.ENVIRONMENTS:
@@ -78,6 +90,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "list":
         _list()
         return 0
+    from qdjax.runner import Interrupts, Stopped
+
+    # Until the run installs its own handling, a signal finds nothing to save: exit at once.
+    guard = Interrupts("interrupted before the run started: nothing was written").__enter__()
+    guard.compiling = True
     try:
         if args.command == "show":
             _show(args.algo)
@@ -88,19 +105,34 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--seeds={args.seeds} is invalid: must be >= 1")
         if args.chunk is not None and args.chunk < 1:
             raise ValueError(f"--chunk={args.chunk} is invalid: must be >= 1")
+        if args.overwrite and args.resume:
+            raise ValueError("--overwrite and --resume exclude each other: replace the run, or continue it")
         from qdjax.run import run_to_dir, use_compile_cache
 
         if args.compile_cache:
             use_compile_cache(args.compile_cache)
-
         summary = run_to_dir(
             args.algo, args.env, args.budget, range(args.first_seed, args.first_seed + args.seeds), args.out,
             settings=settings, env_params=env_params, overwrite=args.overwrite, resume=args.resume,
             progress=not args.no_progress, chunk_steps=args.chunk, plots=not args.no_plots, from_text=True,
+            checkpoint_seconds=args.checkpoint_every,
         )
     except ValueError as e:
         print(f"qdjax: error: {e}", file=sys.stderr)
         return 2
+    except Stopped as e:
+        print(f"qdjax: {e}; checkpoint saved in {args.out}/checkpoint.npz: continue with the same command and "
+              "--resume", file=sys.stderr)
+        return e.exit_code
+    except OSError as e:  # a full disk, a folder removed under the run
+        print(f"qdjax: error: {e}", file=sys.stderr)
+        return 2
+    finally:
+        guard.__exit__()
+    if summary.get("already_finished"):
+        print(f"{args.out} is a finished run ({summary['algo']} on {summary['env']}, {summary['budget']} evaluations per "
+              "seed): nothing to resume")
+        return 0
     cov = ", ".join(f"{c:.2f}" for c in summary["coverage"])
     print(f"{summary['algo']} on {summary['env']}: coverage {cov} % (seeds {summary['seeds']}); "
           f"{sum(summary['evaluations'])} evaluations in {summary['wall_seconds']:.1f} s "

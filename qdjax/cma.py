@@ -40,7 +40,7 @@ class CMAState:
     stored: jax.Array  # (emitters,) solutions each emitter stored since it (re)started
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _strategy(population: int, genome_size: int, sigma0: float):
     from evosax.algorithms import CMA_ES
 

@@ -15,7 +15,8 @@ import difflib
 import math
 import numbers
 import typing
-from typing import Any, ClassVar, Iterable, Mapping
+from collections.abc import Iterable, Mapping
+from typing import Any, ClassVar
 
 import jax
 import numpy as np

@@ -21,11 +21,11 @@ from typing import Any, ClassVar
 import jax
 import jax.numpy as jnp
 
+from envs.base import PathSignature
 from qdjax import autoencoder as ae_lib
 from qdjax import learned
 from qdjax.config import Part, check_choice, check_int, check_number, fail, setting
 from qdjax.metrics import Field
-from envs.base import PathSignature
 from qdjax.task import Needs, signature_terms
 
 

@@ -99,7 +99,7 @@ class ElitistEmitters(Exploitation):
             fail("scheduler.chunk_size", chunk, f"must be >= the cost of one bootstrap ({self.bootstrap_cost} "
                  "evaluations), or no emitter could ever start")
 
-    def resolved(self, budget: int) -> "ElitistEmitters":
+    def resolved(self, budget: int) -> ElitistEmitters:
         """The automatic settings made explicit."""
         return dataclasses.replace(self, reward_archive_capacity=self.reward_archive_capacity or min(budget, 5_000))
 

@@ -1,6 +1,6 @@
 """Crash-safe result files: every write goes to a temporary file in the same folder, is flushed
 to disk, then atomically renamed over the target, so an interrupted run never leaves a
-half-written file. Also the (de)serialisation of search-state pytrees for checkpoints."""
+half-written file (a full disk leaves the previous version in place)."""
 from __future__ import annotations
 
 import csv
@@ -8,11 +8,10 @@ import io
 import json
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 
@@ -68,30 +67,3 @@ def jsonable(x):
     if isinstance(x, tuple):
         return list(x)
     raise TypeError(f"not JSON serialisable: {type(x)}")
-
-
-def _is_key(leaf) -> bool:
-    return hasattr(leaf, "dtype") and jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key)
-
-
-def state_to_arrays(state) -> dict[str, np.ndarray]:
-    """Flat {'leaf_i': array} of a pytree; typed PRNG keys are stored as their raw key data."""
-    out = {}
-    for i, leaf in enumerate(jax.tree.leaves(state)):
-        out[f"leaf_{i}"] = np.asarray(jax.random.key_data(leaf) if _is_key(leaf) else leaf)
-    return out
-
-
-def arrays_to_state(template, arrays) -> Any:
-    """Inverse of `state_to_arrays`, given a template pytree of the same structure."""
-    leaves, treedef = jax.tree.flatten(template)
-    restored = []
-    for i, leaf in enumerate(leaves):
-        a = arrays[f"leaf_{i}"]
-        if _is_key(leaf):
-            restored.append(jax.random.wrap_key_data(jnp.asarray(a), impl=jax.random.key_impl(leaf)))
-        else:
-            if a.shape != np.shape(leaf):
-                raise ValueError(f"checkpoint leaf {i} has shape {a.shape}, expected {np.shape(leaf)}")
-            restored.append(jnp.asarray(a, dtype=leaf.dtype))
-    return jax.tree.unflatten(treedef, restored)

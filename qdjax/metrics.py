@@ -10,7 +10,8 @@ CSV and the plots ask it what it holds instead of guessing from the algorithm.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Iterator, Mapping
+from collections.abc import Iterator, Mapping
+from typing import Any
 
 import flax.struct
 import jax
@@ -92,7 +93,7 @@ class Progress:
     evaluations: jax.Array
     explore_evaluations: jax.Array  # the exploration share of `evaluations`
 
-    def record(self, task, batch, mask, exploration: bool = True) -> "Progress":
+    def record(self, task, batch, mask, exploration: bool = True) -> Progress:
         """Count the masked-in evaluations of a batch of Individuals."""
         in_area = (batch.area[:, None] == jnp.arange(task.n_areas)[None, :]) & mask[:, None]
         best = jnp.max(jnp.where(in_area, batch.reward[:, None], 0.0), axis=0)
@@ -108,7 +109,7 @@ class Progress:
             explore_evaluations=self.explore_evaluations + (n if exploration else 0),
         )
 
-    def count(self, mask) -> "Progress":
+    def count(self, mask) -> Progress:
         """Count evaluations against the budget without recording what they found."""
         n = mask.sum(dtype=jnp.int32)
         return self.replace(evaluations=self.evaluations + n, explore_evaluations=self.explore_evaluations + n)

@@ -118,7 +118,7 @@ class Search:
     simulator outside JAX), `metrics`, `archives`, and `n_steps` (steps that spend the budget)."""
 
     def __init__(self, config: SearchConfig, task, budget: int, name: str = "search"):
-        check_int("budget", budget, 1)
+        check_int("budget", budget, 1, 2**31 - 1)  # evaluations are counted in int32
         self.name, self.budget = name, int(budget)
         for f in dataclasses.fields(config):
             value = getattr(config, f.name)

@@ -26,7 +26,7 @@ the solve), while the part we need is a few dozen lines of jax.numpy.
 from __future__ import annotations
 
 import functools
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -82,7 +82,7 @@ def log_signature_size(d: int, depth: int) -> int:
     )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def lyndon_words(d: int, depth: int) -> tuple[Word, ...]:
     """Lyndon words of length 1..depth over letters 0..d-1, by length, then lexicographically."""
     _check(d, depth)
@@ -124,7 +124,7 @@ def _standard_factorisation(w: Word) -> tuple[Word, Word]:
     raise ValueError(f"{w} has no proper Lyndon suffix")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _bracket_expansion(w: Word) -> dict[Word, int]:
     """P_w expanded in words: integer coefficients."""
     if len(w) == 1:
@@ -147,7 +147,7 @@ def _bracket_string(w: Word) -> str:
     return f"[{_bracket_string(u)},{_bracket_string(v)}]"
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _lyndon_projection(d: int, k: int) -> tuple[np.ndarray, np.ndarray | None]:
     """For level k: the level-local indices of its Lyndon words, and the inverse of
     M[i, j] = coefficient of Lyndon word w_j in P_{w_i} (None where M is the identity)."""

@@ -79,10 +79,9 @@ def test_cma_me_emitters_restart_when_they_store_nothing(point):
 
 
 def test_moo_nr_survivors_are_the_nsga2_selection(point):
+    from qdjax import genome
     from qdjax.novelty import knn_novelty
     from qdjax.selection import nsga2_select
-
-    from qdjax import genome
 
     algo = qdjax.make("moo_nr", point, budget=600, generation={"population": 20})
     s = jax.jit(algo.init)(jax.random.key(4))

@@ -177,7 +177,7 @@ def test_resume_continues_a_checkpointed_run(tmp_path, monkeypatch):
         qdjax.run.run_to_dir("ns", "hardmaze", 140, [0], out, **args)
     monkeypatch.setattr(qdjax.run.History, "extend", real_extend)
     with np.load(out / "checkpoint.npz") as c:
-        assert c["history_evaluations"].tolist() == [[20, 60]]  # init + the one finished chunk
+        assert c["history/evaluations"].tolist() == [[20, 60]]  # init + the one finished chunk
     assert not (out / "summary.json").exists()
     resumed = qdjax.run.run_to_dir("ns", "hardmaze", 140, [0], out, resume=True, **args)
     fresh = qdjax.run.run_to_dir("ns", "hardmaze", 140, [0], tmp_path / "fresh", **args)

@@ -501,7 +501,7 @@ def _check_ball_invariants(rs, reset_rs):
     # grabbed: the ball's previous position was within 10 of the robot's new centre
     d_grab = np.linalg.norm(balls[:, :-1] - pos[:, 1:, None, :], axis=-1)
     assert (d_grab[grabbed] <= 10.0 + 1e-4).all()
-    assert ((grabbed.sum(-1) <= 1)).all()
+    assert (grabbed.sum(-1) <= 1).all()
     in_basket = np.linalg.norm(pos[:, 1:] - BASKET, axis=-1) <= 10.0 + 1e-4
     collected = (prev == HELD) & (cur == COLLECTED)
     dropped = (prev == HELD) & (cur == ON_FLOOR)
@@ -606,7 +606,8 @@ def _pix(x, y):
     return int(y // PIX), int(x // PIX)  # (row, col), y down
 
 
-def _rs(robot, balls=BALLS, status=np.zeros(6)):
+def _rs(robot, balls=BALLS, status=None):
+    status = np.zeros(6) if status is None else status
     rs = np.concatenate([np.asarray(robot, float), np.asarray(balls, float).ravel(), status])
     return jnp.asarray(rs.astype(np.float32))
 

@@ -17,12 +17,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import shared_file
+from test_collectball import BALLS, BASKET, Script, _pursuit_rollouts
+
 from envs import evaluate, fastsim, make_env
 from envs.collectball import COLLECTED, HELD, ON_FLOOR, BallState, CollectBall
 from envs.geometry import read_pbm, walls_from_segments
-from test_collectball import BALLS, BASKET, Script, _pursuit_rollouts
 
 STILL_OFF = np.array([0.0, 0.0, -1.0], np.float32)
 STILL_ON = np.array([0.0, 0.0, 1.0], np.float32)

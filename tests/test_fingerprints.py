@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from fingerprints import OUT, RUNS, fingerprint
 
 LEARNED = {"taxons", "taxo_n", "taxo_s", "nt"} | {n for n in RUNS if n.startswith("stax")}

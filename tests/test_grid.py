@@ -1,6 +1,6 @@
 import jax.numpy as jnp
-import pytest
 import numpy as np
+import pytest
 
 from qdjax import grid
 

@@ -14,8 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import shared_file
+
 from envs import evaluate, fastsim, make_env, sample_indices
 from envs.geometry import rasterize, read_pbm
 from envs.hardmaze import MazeState

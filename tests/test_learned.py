@@ -17,8 +17,8 @@ import pytest
 
 import envs
 import qdjax
-from qdjax import autoencoder as ae_lib
 from envs.point2d import Point2D
+from qdjax import autoencoder as ae_lib
 from qdjax import learned
 
 

@@ -16,12 +16,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import shared_file
 
 import envs
 from envs.base import evaluate, sample_indices
 from envs.redundant_arm import CHOICES, RULES, ArmState, RedundantArm, integrate
-
-from conftest import shared_file
 
 N = 20
 SEG = 0.05

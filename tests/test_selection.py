@@ -1,9 +1,9 @@
 """Non-dominated sorting, crowding distance and NSGA-II selection against brute-force numpy."""
+import math
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-import math
 
 from qdjax.selection import authors_crowding_distance, crowding_distance, nsga2_select, pareto_fronts, pareto_ranks
 

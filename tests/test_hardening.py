@@ -1,0 +1,251 @@
+"""Hardening: the failures a new user met (bad input, data loss with --overwrite, tracebacks,
+signals, checkpoints) each as a test. Runs use point2d, whose program compiles in seconds."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import envs
+import qdjax.run
+from qdjax import algorithms, checkpoint, cli
+
+POINT = ["--budget", "140", "--set", "generation.population=20", "--no-progress", "--no-plots"]
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_cli(capsys, *argv):
+    code = cli.main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """A finished two-seed run; tests copy it before changing anything."""
+    out = tmp_path_factory.mktemp("hard") / "run"
+    assert cli.main(["run", "ns", "point2d", "--seeds", "2", "--out", str(out), *POINT]) == 0
+    return out
+
+
+@pytest.fixture
+def run_copy(finished, tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    for name, data in snapshot(finished).items():
+        (out / name).write_bytes(data)
+    return out
+
+
+def one_line_error(code: int, err: str) -> None:
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("qdjax: error: "), err
+    assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("bad,message", [
+    (["--set", "env.episode_length=0"], "episode_length=0: must be >= 1"),
+    (["--first-seed", "-1"], "--first-seed=-1 is invalid"),
+    (["--first-seed", str(2**32)], "--first-seed=4294967296 is invalid"),
+    (["--set", "budget=5"], "budget is not a setting; use --budget"),
+    (["--set", "generation.genome_low=-inf"], "generation.genome_low=-inf is invalid: must be a finite number"),
+    (["--set", "variation.sigma=nan"], "variation.sigma=nan is invalid"),
+    (["--set", "descriptor.ae_kind=foo"], "unknown setting 'descriptor.ae_kind'"),
+])
+def test_overwrite_with_bad_input_changes_nothing(capsys, run_copy, bad, message):
+    before = snapshot(run_copy)
+    code, _, err = run_cli(capsys, "run", "ns", "point2d", "--seeds", "2", "--out", run_copy, *POINT, "--overwrite",
+                           *bad)
+    one_line_error(code, err)
+    assert message in err
+    assert snapshot(run_copy) == before
+
+
+def test_overwrite_with_fewer_seeds_leaves_no_old_seed_files(capsys, run_copy):
+    assert (run_copy / "archive_seed1.npz").exists()
+    code, _, err = run_cli(capsys, "run", "ns", "point2d", "--seeds", "1", "--out", run_copy, *POINT, "--overwrite")
+    assert code == 0, err
+    assert sorted(p.name for p in run_copy.glob("*_seed*")) == ["archive_seed0.npz"]
+    assert json.loads((run_copy / "summary.json").read_text())["seeds"] == [0]
+
+
+def test_out_under_a_file_and_a_file_as_out_are_one_line_errors(capsys, tmp_path):
+    (tmp_path / "file").write_text("x")
+    for out in (tmp_path / "file", tmp_path / "file" / "run"):
+        code, _, err = run_cli(capsys, "run", "ns", "point2d", "--out", out, *POINT)
+        one_line_error(code, err)
+        assert "not a folder" in err
+    assert (tmp_path / "file").read_text() == "x"
+
+
+def test_budgets_beyond_int32_or_memory_are_refused_before_anything_is_written(capsys, tmp_path, monkeypatch):
+    code, _, err = run_cli(capsys, "run", "ns", "point2d", "--out", tmp_path / "a", "--budget", 10**20)
+    one_line_error(code, err)
+    assert "budget=100000000000000000000 is invalid" in err
+    monkeypatch.setattr(qdjax.run, "available_memory", lambda: (2**20, "available host memory"))
+    code, _, err = run_cli(capsys, "run", "ns", "point2d", "--out", tmp_path / "b", "--budget", 10**6)
+    one_line_error(code, err)
+    assert "needs about" in err and "lower --budget or --seeds" in err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def _corrupt(path: Path, how: str) -> None:
+    data = path.read_bytes()
+    if how == "truncated":
+        path.write_bytes(data[: len(data) // 2])
+    elif how == "empty":
+        path.write_bytes(b"")
+    elif how == "random":
+        path.write_bytes(np.random.default_rng(0).bytes(4096))
+    elif how == "keyless":
+        with zipfile.ZipFile(path, "w") as z:
+            z.writestr("something.npy", b"")
+    elif how == "other_run":  # a checkpoint of another configuration, renamed into place
+        with np.load(path) as c:
+            arrays = dict(c)
+        arrays["meta/config"] = np.asarray(json.dumps({"algo": "ns", "budget": 1}))
+        np.savez(path.with_suffix(".tmp.npz"), **arrays)
+        path.with_suffix(".tmp.npz").replace(path)
+
+
+@pytest.mark.parametrize("how", ["truncated", "empty", "random", "keyless", "other_run"])
+def test_a_damaged_checkpoint_is_a_one_line_error_and_is_kept(capsys, run_copy, how):
+    (run_copy / "summary.json").unlink()  # an unfinished run
+    _corrupt(run_copy / "checkpoint.npz", how)
+    before = snapshot(run_copy)
+    code, _, err = run_cli(capsys, "run", "ns", "point2d", "--seeds", "2", "--out", run_copy, *POINT, "--resume")
+    one_line_error(code, err)
+    assert "checkpoint" in err
+    assert snapshot(run_copy) == before
+
+
+def test_resume_with_another_setting_is_refused(capsys, run_copy):
+    (run_copy / "summary.json").unlink()
+    code, _, err = run_cli(capsys, "run", "ns", "point2d", "--seeds", "2", "--out", run_copy, *POINT, "--resume",
+                           "--set", "generation.k=10")
+    one_line_error(code, err)
+    assert "describes another run" in err
+
+
+def test_checkpoints_are_keyed_by_field_and_refuse_what_does_not_fit(tmp_path):
+    import jax.numpy as jnp
+
+    state = {"archive": {"count": jnp.int32(3), "data": jnp.arange(6.0).reshape(3, 2)}, "k": jnp.ones(2)}
+    path = tmp_path / "c.npz"
+    checkpoint.save(path, state, {"evaluations": np.zeros((1, 1))}, 1.5, {"a": 1}, "v")
+    with np.load(path) as c:
+        assert {"state/['archive']['count']", "state/['archive']['data']", "state/['k']"} <= set(c.files)
+    restored, history, wall = checkpoint.load(path, state, {"a": 1}, "v")
+    np.testing.assert_array_equal(restored["archive"]["data"], state["archive"]["data"])
+    assert wall == 1.5 and history["evaluations"].shape == (1, 1)
+    renamed = {"archive": {"count": state["archive"]["count"], "elites": state["archive"]["data"]}, "k": state["k"]}
+    with pytest.raises(ValueError, match="elites"):
+        checkpoint.load(path, renamed, {"a": 1}, "v")
+    reshaped = {**state, "k": jnp.ones(3)}
+    with pytest.raises(ValueError, match="k"):
+        checkpoint.load(path, reshaped, {"a": 1}, "v")
+    with pytest.raises(ValueError, match="another run"):
+        checkpoint.load(path, state, {"a": 2}, "v")
+
+
+def test_resuming_a_finished_run_recomputes_nothing(capsys, run_copy):
+    before = snapshot(run_copy)
+    code, out, err = run_cli(capsys, "run", "ns", "point2d", "--seeds", "2", "--out", run_copy, *POINT, "--resume")
+    assert code == 0, err
+    assert "is a finished run" in out and "nothing to resume" in out
+    assert snapshot(run_copy) == before  # wall time and files unchanged
+
+
+def test_resume_of_an_empty_folder_says_so(capsys, tmp_path):
+    (tmp_path / "run").mkdir()
+    code, _, err = run_cli(capsys, "run", "ns", "point2d", "--out", tmp_path / "run", *POINT, "--resume")
+    one_line_error(code, err)
+    assert "nothing to resume" in err
+
+
+@pytest.mark.parametrize("params,message", [
+    ({"episode_length": 0}, "must be >= 1"),
+    ({"episode_length": 2.5}, "env.episode_length=2.5 is invalid: must be an integer"),
+    ({"episode_length": True}, "must be an integer"),
+])
+def test_environment_parameters_are_checked(params, message):
+    with pytest.raises(ValueError, match=message):
+        envs.make_env("point2d", **params)
+
+
+def test_environment_tuples_must_be_finite_and_of_the_right_length():
+    with pytest.raises(ValueError, match=r"env.start\[1\]=nan is invalid: must be a finite number"):
+        envs.make_env("hardmaze", start=(60.0, float("nan"), 45.0))
+    with pytest.raises(ValueError, match="env.start=.* must have 3 values"):
+        envs.make_env("hardmaze", start=(1.0, 2.0))
+    assert envs.make_env("hardmaze", start=(np.float32(70), 450, 45.0)).start == (70.0, 450.0, 45.0)
+
+
+def test_numpy_scalars_are_settings_like_python_numbers():
+    env = envs.make_env("point2d", episode_length=np.int64(3))
+    assert env.episode_length == 3 and type(env.episode_length) is int
+    algo = algorithms.build("ns", env, 1000, {"variation.sigma": np.float32(0.25), "generation.k": np.int32(5)})
+    assert algo.config.variation.sigma == pytest.approx(0.25) and algo.config.generation.k == 5
+
+
+# -- signals, in a real process --------------------------------------------------------------
+
+def _start(args: list, log: Path) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(REPO), "JAX_PLATFORMS": "cpu"}
+    return subprocess.Popen([sys.executable, "-m", "qdjax.cli", *map(str, args)], stdout=subprocess.PIPE,
+                            stderr=log.open("w"), env=env, cwd=REPO)
+
+
+def _wait_for(condition, seconds: float) -> bool:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if condition():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_sigterm_during_a_run_checkpoints_and_resume_continues(tmp_path):
+    out, log = tmp_path / "run", tmp_path / "stderr.txt"
+    args = ["run", "ns", "point2d", "--budget", 400_000, "--set", "generation.population=20", "--chunk", 20,
+            "--checkpoint-every", 0, "--no-plots", "--out", out]
+    proc = _start([*args, "--no-progress"], log)
+    assert _wait_for(lambda: (out / "checkpoint.npz").exists(), 120), log.read_text()
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(60) == 128 + signal.SIGTERM, log.read_text()
+    assert "checkpoint saved" in log.read_text() and "--resume" in log.read_text()
+    assert not (out / "summary.json").exists()
+    with np.load(out / "checkpoint.npz") as c:
+        done = int(c["history/evaluations"][0, -1])
+    assert 0 < done < 400_000
+    proc = _start([*args, "--resume"], log)  # progress on: it says where it resumes
+    assert _wait_for(lambda: "resuming" in log.read_text(), 120), log.read_text()
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(60) == 128 + signal.SIGTERM, log.read_text()
+    assert f"resuming {out}: {done} of 400000" in log.read_text()
+    with np.load(out / "checkpoint.npz") as c:
+        assert int(c["history/evaluations"][0, -1]) >= done
+
+
+def test_sigint_while_compiling_exits_at_once(tmp_path):
+    log = tmp_path / "stderr.txt"
+    proc = _start(["run", "stax", "point2d", "--budget", 2000, "--out", tmp_path / "run"], log)
+    assert _wait_for(lambda: "compiling stax for point2d..." in log.read_text(), 120), log.read_text()
+    sent = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(30) == 128 + signal.SIGINT
+    assert time.monotonic() - sent < 5.0
+    assert "interrupted while compiling" in log.read_text() and "Traceback" not in log.read_text()
