@@ -1,12 +1,14 @@
 # Two entry points, each creating its own virtual environment on first use:
 #   make demo   run Novelty Search on HardMaze (2 seeds, 20,000 evaluations each) on the CPU
 #   make demo-stax   a short STAX run on Curling (10,000 evaluations; about 6 minutes on 2 cores)
-#   make test   run the test suite
+#   make test   the test suite without the tests marked slow (about 10 minutes on 2 cores)
+#   make test-slow   the slow tests: multi-seed searches, the table envs through the CLI, learned fingerprints
+#   make ci     what CI runs on a clean clone: lint, every test, the API docs
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo demo-stax test bench clean
+.PHONY: demo demo-stax test test-slow lint docs ci bench clean
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -26,11 +28,24 @@ demo-stax: $(VENV)/.installed
 # The learned-space tests run in their own process: their autoencoder programs would otherwise
 # add to the memory that the rest of the suite's compiled programs keep (CI has 24 GiB).
 test: $(VENV)/.installed
-	$(BIN)/python -m pytest -q --ignore=tests/test_learned.py
-	$(BIN)/python -m pytest -q tests/test_learned.py
+	$(BIN)/python -m pytest -q -m "not slow" --ignore=tests/test_learned.py
+	$(BIN)/python -m pytest -q -m "not slow" tests/test_learned.py
+
+test-slow: $(VENV)/.installed
+	$(BIN)/python -m pytest -q -m slow --ignore=tests/test_learned.py
+	$(BIN)/python -m pytest -q -m slow tests/test_learned.py
+
+lint: $(VENV)/.installed
+	$(BIN)/ruff check qdjax envs tests benchmarks examples docs
+
+# The API reference, from the docstrings (pdoc): docs/api/index.html. Fails on a broken import.
+docs: $(VENV)/.installed
+	$(BIN)/pdoc -q -o docs/api qdjax envs
+
+ci: lint test test-slow docs
 
 bench: $(VENV)/.installed
 	$(BIN)/python benchmarks/throughput.py
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs .pytest_cache docs/api

@@ -187,7 +187,10 @@ def test_resume_continues_a_checkpointed_run(tmp_path, monkeypatch):
         np.testing.assert_array_equal(a["genome"], b["genome"])
 
 
-@pytest.mark.parametrize("env_name", ["curling", "billiard", "redundant_arm", "collectball"])
+# The table envs compile for about a minute each on 2 cores (their rollouts are tested in
+# tests/test_table*.py): through the CLI they are slow tests.
+@pytest.mark.parametrize("env_name", [pytest.param("curling", marks=pytest.mark.slow),
+                                      pytest.param("billiard", marks=pytest.mark.slow), "redundant_arm", "collectball"])
 def test_every_algorithm_family_runs_on_every_env_through_the_cli(capsys, tmp_path, env_name):
     for algo in ("ns", "rs"):
         out = tmp_path / f"{algo}_{env_name}"
