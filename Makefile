@@ -40,7 +40,8 @@ lint: $(VENV)/.installed
 
 # The API reference, from the docstrings (pdoc): docs/api/index.html. Fails on a broken import.
 docs: $(VENV)/.installed
-	$(BIN)/pdoc -q -o docs/api qdjax envs
+	$(BIN)/pdoc -o docs/api qdjax envs 2>&1 | tee $(VENV)/pdoc.log
+	@! grep -qi "warn\|error" $(VENV)/pdoc.log || (echo "pdoc warned: see above"; exit 1)
 
 ci: lint test test-slow docs
 

@@ -46,10 +46,14 @@ def _checked(name: str, value, annotation):
     elif annotation is int:
         if isinstance(value, bool) or not isinstance(value, numbers.Integral):
             raise bad("must be an integer")
+        if not -(2**31) <= value < 2**31:
+            raise bad("must fit in int32")
         value = int(value)
     elif annotation is float:
         if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
             raise bad("must be a finite number")
+        if abs(value) > float(np.finfo(np.float32).max):
+            raise bad("must be a float32 number")
         value = float(value)
     elif origin is tuple:
         if not isinstance(value, (tuple, list)):

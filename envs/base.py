@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, ClassVar, Protocol
 
+import chex
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -231,6 +232,8 @@ def evaluate(env: Env, genomes, n_samples: int = 1, with_render: bool = False, u
              rounding: str = "ceil", indices: tuple[int, ...] | None = None,
              signature: PathSignature | None = None) -> Rollout:
     """Roll out a batch of genomes (B, genome_size) in one call; jit it or call it inside a jitted step."""
+    chex.assert_rank(genomes, 2)  # checked while tracing: a wrong shape names itself, not a scan error
+    chex.assert_axis_dimension(genomes, 1, env.controller.genome_size)
     return jax.vmap(lambda g: rollout(env, g, n_samples, with_render, unroll, rounding, indices, signature))(genomes)
 
 

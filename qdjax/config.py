@@ -37,22 +37,31 @@ def fail(field: str, value: Any, allowed: str) -> typing.NoReturn:
     raise ValueError(f"{field}={value!r} is invalid: {allowed}")
 
 
+#: Settings end up in int32 / float32 arrays: beyond these they would wrap or become inf.
+INT32_MAX = 2**31 - 1
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
 def check_int(name: str, value: Any, minimum: int, maximum: int | None = None) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        fail(name, value, f"must be an integer >= {minimum}" + (f" and <= {maximum}" if maximum is not None else ""))
-    if maximum is not None and value > maximum:
-        fail(name, value, f"must be an integer >= {minimum} and <= {maximum}")
+    """An integer in [minimum, maximum] (at most INT32_MAX)."""
+    maximum = INT32_MAX if maximum is None else min(maximum, INT32_MAX)
+    if isinstance(value, bool) or not isinstance(value, int) or not minimum <= value <= maximum:
+        fail(name, value, f"must be an integer >= {minimum}" + (f" and <= {maximum}" if maximum != INT32_MAX else
+                                                                 f" (at most {INT32_MAX}: int32)"))
 
 
 def check_number(name: str, value: Any, low: float, high: float = math.inf, *, low_open: bool = False,
                  high_open: bool = False) -> None:
     """A finite real number in [low, high] (open at either end if asked)."""
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    in_range = ok and abs(value) <= FLOAT32_MAX  # a float32 setting: larger would be inf on the device
     ok = ok and (value > low if low_open else value >= low) and (value < high if high_open else value <= high)
     if not ok:
         lo = f"{'>' if low_open else '>='} {low}"
         hi = "" if high == math.inf else f" and {'<' if high_open else '<='} {high}"
         fail(name, value, f"must be a finite number {lo}{hi}")
+    if not in_range:
+        fail(name, value, f"must be a float32 number (|x| <= {FLOAT32_MAX:.4g})")
 
 
 def check_choice(name: str, value: Any, choices: Iterable[str]) -> None:

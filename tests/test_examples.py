@@ -23,8 +23,10 @@ def test_own_task_and_ask_tell_give_the_readme_numbers(capsys):
     assert batches > 5000 // 200  # emitter batches of 12 are asked too
 
 
-def test_compare_seeds_prints_medians_and_a_p_value(capsys):
-    result = compare_seeds.main(["ns", "rs", "--budget", "600", "--seeds", "3"])
+def test_compare_seeds_prints_medians_a_p_value_and_a_figure(capsys, tmp_path):
+    figure = tmp_path / "compare.png"
+    result = compare_seeds.main(["ns", "rs", "--budget", "600", "--seeds", "3", "--plot", str(figure)])
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     out = capsys.readouterr().out
     assert "ns " in out and "rs " in out and "Mann-Whitney U" in out
     assert result["coverage"]["ns"].shape == (3,) and 0.0 <= result["p"] <= 1.0

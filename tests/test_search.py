@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -99,6 +100,7 @@ def test_ask_tell_equals_step_over_a_whole_run(name, budget, settings):
     stepped, m_step = step_run(algo, key)
     told, m_tell, batches = ask_tell_run(algo, key)
     assert_same_search(stepped, told, algo)
+    chex.assert_trees_all_equal(stepped.archive, told.archive)  # every archived field, bitwise
     assert float(m_step.coverage) == float(m_tell.coverage)
     if name == "serene":
         assert int(m_tell.emitters_created) > 0 and batches > budget // 200  # emitter batches were asked

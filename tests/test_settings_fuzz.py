@@ -59,3 +59,57 @@ def test_any_setting_is_accepted_or_refused_with_a_value_error(drawn):
         message = str(e)
         assert message and "\n" not in message.strip()
         assert key.split(".")[-1] in message or key.split(".")[0] in message or "env." in message, message
+
+
+CHEAP = ["ns", "rns", "rs", "moo_nr", "serene", "me", "ns_multi"]
+
+
+def _default_text(name: str, key: str) -> str:
+    """The setting's current value as the command line writes it (a valid value to start from)."""
+    if key.startswith("env."):
+        return "3"
+    value = algorithms.resolve(name).config
+    for part in key.split("."):
+        value = getattr(value, part)
+    if dataclasses.is_dataclass(value):
+        return value.kind
+    return ",".join(map(str, value)) if isinstance(value, tuple) else str(value).lower()
+
+
+@st.composite
+def cheap_setting(draw):
+    name = draw(st.sampled_from(CHEAP))
+    key = draw(st.sampled_from(_keys(name) + ["env.episode_length"]))
+    # Half the draws start from the valid default (so that some runs do run), half from anything.
+    value = draw(st.one_of(st.just(_default_text(name, key)), VALUES))
+    return name, key, value
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # a value that overflows a float32 / int32 constant
+@settings(max_examples=12, deadline=None, derandomize=True)
+@given(cheap_setting())
+def test_a_generated_setting_runs_or_exits_2_with_one_line(tmp_path_factory, drawn):
+    name, key, value = drawn
+    out = tmp_path_factory.mktemp("fuzz") / "run"
+    argv = ["run", name, "point2d", "--budget", "400", "--no-progress", "--no-plots", "--out", str(out),
+            "--set", f"{key}={value}"]
+    import contextlib
+    import io
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        code = cli.main(argv)
+    assert code in (0, 2), err.getvalue()
+    if code == 2:
+        lines = err.getvalue().strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("qdjax: error: "), err.getvalue()
+    else:
+        assert (out / "summary.json").exists()
+        RAN.append((name, key, value))
+
+
+RAN: list = []
+
+
+def test_some_generated_settings_did_run():
+    assert RAN, "no generated setting was accepted: the fuzz test above only tested refusals"
