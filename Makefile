@@ -28,12 +28,12 @@ demo-stax: $(VENV)/.installed
 # The learned-space tests run in their own process: their autoencoder programs would otherwise
 # add to the memory that the rest of the suite's compiled programs keep (CI has 24 GiB).
 test: $(VENV)/.installed
-	$(BIN)/python -m pytest -q -m "not slow" --ignore=tests/test_learned.py
-	$(BIN)/python -m pytest -q -m "not slow" tests/test_learned.py
+	$(BIN)/python -m pytest -q -m "not slow" --durations=15 --ignore=tests/test_learned.py
+	$(BIN)/python -m pytest -q -m "not slow" --durations=10 tests/test_learned.py
 
 test-slow: $(VENV)/.installed
-	$(BIN)/python -m pytest -q -m slow --ignore=tests/test_learned.py
-	$(BIN)/python -m pytest -q -m slow tests/test_learned.py
+	$(BIN)/python -m pytest -q -m slow --durations=15 --ignore=tests/test_learned.py
+	$(BIN)/python -m pytest -q -m slow --durations=10 tests/test_learned.py
 
 lint: $(VENV)/.installed
 	$(BIN)/ruff check qdjax envs tests benchmarks examples docs
