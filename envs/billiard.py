@@ -7,8 +7,9 @@ enabled, motor torques 1e5 / 1e4 (AUDIT #19; qdjax had pi/2 and a free joint 1, 
 earlier gym_billiard: `joint_limits=(0.5 * math.pi, None)` gives them back). The ball radius 0.2
 is SPEC's (that code's parameters file says 0.15; not changed here). Walls, skin and link 1's span are Curling's (the
 same physics code). The policy is a 5th-degree polynomial DMP per joint of the normalised time
-(genome 12), giving joint speeds. 300 steps (the code; the text says 500). Two holes at
-(-1.5, 1.5) and (1.5, 1.5), radius 0.4: as in the original, the episode ends when the ball's
+(genome 12), giving joint speeds; `controller_kind="taxons"` is the code's whole DMP agent
+(core/evolution/agents.py DMPAgent: a scale gene per joint and an action-length gene, genome
+15). 300 steps (the code; the text says 500). Two holes at (-1.5, 1.5) and (1.5, 1.5), radius 0.4: as in the original, the episode ends when the ball's
 centre enters one, and a final position inside a hole is rewarded (R - d) / R. The descriptor
 is the final ball position (grid [-1.35, 1.35]^2). Frames never show the arm: TAXONS moves it
 out of the table before the final observation. Box2D lets Billiard's bodies sleep; this does not.
@@ -24,7 +25,7 @@ import numpy as np
 
 from envs import table
 from envs.base import area_reward
-from envs.controllers import PolynomialDMP
+from envs.controllers import PolynomialDMP, TaxonsDMP
 from envs.curling import Curling
 
 BILLIARD_TABLE = table.TableParams(
@@ -44,6 +45,10 @@ class Billiard(Curling):
 
     name: ClassVar[str] = "billiard"
     episode_length: int = 300
+    #: `dmp`: the 12 polynomial coefficients only (qdjax before). `taxons`: the ICRA code's
+    #: DMPAgent, adding a `scale` gene per joint and the action-length gene (genome 15;
+    #: `envs.controllers.TaxonsDMP`).
+    controller_kind: str = "dmp"
 
     params: ClassVar[table.TableParams] = BILLIARD_TABLE
     reward_centers: ClassVar[np.ndarray] = np.array([[-1.5, 1.5], [1.5, 1.5]], np.float32)
@@ -51,8 +56,15 @@ class Billiard(Curling):
     can_terminate: ClassVar[bool] = True
     render_arm: ClassVar[bool] = False
 
+    def __post_init__(self):
+        super().__post_init__()
+        if self.controller_kind not in ("dmp", "taxons"):
+            raise ValueError(f"Billiard.controller_kind={self.controller_kind!r}: must be one of 'dmp', 'taxons'")
+
     @property
-    def controller(self) -> PolynomialDMP:
+    def controller(self) -> PolynomialDMP | TaxonsDMP:
+        if self.controller_kind == "taxons":
+            return TaxonsDMP(n_joints=2, horizon=self.episode_length, degree=5)
         return PolynomialDMP(n_joints=2, horizon=self.episode_length, degree=5)
 
     def done(self, state: table.TableState):

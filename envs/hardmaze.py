@@ -7,7 +7,9 @@ whose walls are thick segments fitted to the original `maze_hard.pbm` (200x200 p
 pixel; IoU 0.978, 118 of 40,000 pixels differ, mostly where two walls meet; tested). The robot
 (radius 10) starts at (60, 450) heading 45 degrees (the XML's theta, which fastsim's Settings
 reads in degrees) and is driven by a 5-5-5-2 network (genome 63) reading 3 lasers (+45, 0, -45
-degrees, range 100, a miss reads 100) and 2 bumpers. Each episode lasts 2000 steps; the reward
+degrees, range 100, a miss reads 100) and 2 bumpers; `controller_kind="taxons"` gives TAXONS'
+agent instead (5-5-2, genome 43, the same 5 inputs; the ICRA code's maze env is not public, so
+its inputs are assumed to be these). Each episode lasts 2000 steps; the reward
 areas at (60, 60) and (100, 200), radius 50, pay (R - d) / R at the final step only. The
 ground-truth descriptor is the final position / 600.
 
@@ -33,7 +35,7 @@ import numpy as np
 
 from envs import fastsim, render2d
 from envs.base import area_reward
-from envs.controllers import MLPController
+from envs.controllers import MLPController, TaxonsMLP
 from envs.geometry import Walls, border_walls, rasterize, walls_from_segments
 
 WORLD_SIZE = 600.0
@@ -55,7 +57,7 @@ MAZE_WALLS = np.array(
 
 
 #: The named settings of HardMaze and their choices; the first is the default (the code's).
-CHOICES = {"collision": ("pixel", "disk"), "lasers": ("pixel", "exact")}
+CHOICES = {"collision": ("pixel", "disk"), "lasers": ("pixel", "exact"), "controller_kind": ("serene", "taxons")}
 
 
 def maze_walls() -> Walls:
@@ -84,9 +86,12 @@ class HardMaze:
     #: The robot's radius in frames, in world units: 6 is the code's 2-px disk of its 200-px
     #: frame (x 3 units per px); 15 was drawn larger so that it stays visible at 64x64.
     render_robot_radius: float = 6.0
+    #: `serene`: the SERENE/STAX 5-5-5-2 network (genome 63). `taxons`: TAXONS' ICRA agent,
+    #: 5-5-2 with per-neuron biases, sigmoid then tanh, output x 5, zero after its action-length
+    #: gene (genome 43; `envs.controllers.TaxonsMLP`).
+    controller_kind: str = "serene"
 
     robot: ClassVar[fastsim.Robot] = fastsim.Robot()
-    controller: ClassVar[MLPController] = MLPController((5, 5, 5, 2))
     descriptor_low: ClassVar[tuple[float, float]] = (0.0, 0.0)
     descriptor_high: ClassVar[tuple[float, float]] = (1.0, 1.0)
     reward_centers: ClassVar[np.ndarray] = np.array([[60.0, 60.0], [100.0, 200.0]], np.float32)
@@ -110,6 +115,13 @@ class HardMaze:
         object.__setattr__(self, "pixels", pixels)
         object.__setattr__(self, "_background", self.background_image(64))
         object.__setattr__(self, "_grid", render2d.pixel_centers((0.0, 0.0), (WORLD_SIZE, WORLD_SIZE)))
+        controller = (MLPController((5, 5, 5, 2)) if self.controller_kind == "serene"
+                      else TaxonsMLP((5, 5, 2), horizon=int(self.episode_length)))
+        object.__setattr__(self, "_controller", controller)
+
+    @property
+    def controller(self) -> MLPController | TaxonsMLP:
+        return self._controller
 
     def background_image(self, size: int = 600) -> np.ndarray:
         """The static scene (size, size, 3) for plots; row 0 is y = 0 (y points down)."""

@@ -12,7 +12,9 @@ The exploration generation is the same for every algorithm: parents breed offspr
 the exploitation part watches them (SERENE's candidates), novelty is measured against parents,
 offspring, the archive and the exploitation's reference (SERENE's reward archive), the
 selection picks the survivors and the archive policy what is archived. Budgets are exact: the
-last generation of a chunk evaluates only what is left, the rest of it masked out.
+last generation of a chunk evaluates only what is left, the rest of it masked out. The
+variation is bound to the task (`Variation.bind`), so that it can follow the controller's
+per-gene rules, and it also draws the initial genomes.
 
 Every batch of evaluations is a `request` and an `absorb`, so the same search runs in two ways:
 `step` (evaluation inside the compiled program, `task.evaluate`) and `ask`/`tell` (a simulator
@@ -136,7 +138,8 @@ class Search:
         self.config = c = dataclasses.replace(config, exploitation=x, unroll=unroll)
         self.task = as_task(task, c.descriptor.needs(), unroll)
         self.descriptor, self.selection, self.archive_policy = c.descriptor, c.selection, c.archive
-        self.exploitation, self.scheduler, self.variation = c.exploitation, c.scheduler, c.variation
+        self.exploitation, self.scheduler = c.exploitation, c.scheduler
+        self.variation = c.variation.bind(self.task)  # a variation may read the controller's genes
         self._validate()
         self.archive_capacity = self.archive_policy.capacity(
             self.scheduler.max_generations(self) if self.scheduler.explores else 0,
@@ -266,7 +269,7 @@ class Search:
 
     def _request_init(self, s: SearchState) -> Request:
         _, k_genomes, k_desc = jax.random.split(s.key, 3)
-        genomes = genome.random_genomes(k_genomes, self.pop_size, self.task.genome_size, self.bounds)
+        genomes = self.variation.initial(k_genomes, self.pop_size, self.task.genome_size, self.bounds)
         return Request(genomes, jnp.ones((self.pop_size,), bool), k_desc)
 
     def _absorb_init(self, s: SearchState, req: Request, population: Individuals) -> SearchState:
