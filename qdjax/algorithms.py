@@ -6,6 +6,17 @@ generation's sizes, which default to the authors' NS: M = 100, m = 2, k = 15, si
 `make(name, task, budget, **overrides)` returns a `qdjax.search.Search`: `init(key) -> state`,
 `step(state) -> (state, metrics)`, `ask`/`tell`, `metrics`, `archives`, `n_steps`. Names are the
 thesis names in lower case with `_` for `-`; `qdjax show NAME` prints a composition.
+
+Two code bases stand behind the thesis. The TAXONS chapter's runs come from the ICRA 2020 code
+(GPaolo/taxons, read at commit 8d00ac5d, the last restructuring: core/rnd_qd.py,
+core/utils/optimizer.py, core/evolution/agents.py, core/metrics/ae.py, baselines/): `taxons`,
+`taxo_n`, `taxo_s`, `nt` and the chapter's baselines `ns_icra`, `pns_icra`, `rns_icra`, `rs_icra`
+use its loop (`selection.ReplaceWorst`, `archive.Best(once=True)`, one offspring per agent), its
+agents' mutation (`genome.Gaussian(genes="controller")`) and, on the command line, its
+controllers: an entry's `env_defaults` (`controller_kind="taxons"` on HardMaze and Billiard) are
+applied by `qdjax run` to environments that have the setting, unless `--set env.KEY=...` says
+otherwise (`env_params(name, env_name)`; in Python pass them to `envs.make_env` yourself). The
+other chapters ran the STAX code base (GPaolo/STAX): NS and its relatives, SERENE and STAX.
 """
 from __future__ import annotations
 
@@ -20,20 +31,31 @@ from qdjax.elitist import ElitistEmitters
 from qdjax.genome import Gaussian, Resample
 from qdjax.scheduler import Alternating, EveryGeneration, ExploitOnly
 from qdjax.search import Search, SearchConfig, Sizes
-from qdjax.selection import NSGA2, Alternate, FromArchive, Novelty, Offspring, Surprise
+from qdjax.selection import NSGA2, Alternate, FromArchive, Novelty, Offspring, ReplaceWorst
 
 NS = SearchConfig(descriptor=GroundTruth(), selection=Novelty(), archive=Random(per_generation=5),
                   scheduler=EveryGeneration())
 
-# TAXONS (ICRA 2020): NS in the code of an autoencoder with BatchNorm of the final frame,
-# trained every 30 generations for 5 epochs on the last 30 generations' frames and the archive;
-# novelty or surprise each generation (novelty only for 30); the 5 best archived; each gene
-# mutated with p = 0.2 in each genome mutated with p = 0.9.
-TAXONS = dataclasses.replace(
-    NS, descriptor=Learned(autoencoder="taxons", frames=1, schedule="every", interval=30, unit="generation", epochs=5,
-                           data=("recent", "archive")),
-    selection=Alternate(warmup=30), archive=Best(per_generation=5),
-    variation=Gaussian(sigma=0.05, gene_prob=0.2, agent_prob=0.9))
+# The TAXONS chapter's loop (the ICRA code, core/utils/optimizer.py and core/rnd_qd.py): 100
+# agents, every one re-evaluated each generation (its one offspring: itself, mutated with
+# p = 0.9); novelty against the re-evaluated population (self excluded) and the archive; the 5
+# best by the generation's criterion archived (unless unchanged since archived) and copied over
+# the 5 worst; the initial population is generation 0. Mutation as the code's agents: each
+# weight and bias with p = 0.2, sigma 0.05, weights clipped, biases not (DMP agents: every
+# parameter, unclipped), the action length always.
+ICRA = dataclasses.replace(
+    NS, selection=ReplaceWorst(criterion_kind="novelty", copies=5), archive=Best(per_generation=5, once=True),
+    variation=Gaussian(sigma=0.05, gene_prob=0.2, agent_prob=0.9, genes="controller"),
+    generation=Sizes(population=100, offspring_per_parent=1))
+#: Environment settings of the TAXONS chapter's runs: the ICRA code's agents.
+ICRA_ENV = {"controller_kind": "taxons"}
+
+# TAXONS (ICRA 2020): the ICRA loop in the code of the ICRA autoencoder of the final frame,
+# trained after generations 30, 60, ... for 5 epochs on the frames since the last training and
+# the archive; novelty or surprise each generation (novelty only for the first 30).
+TAXONS_SPACE = Learned(autoencoder="taxons", frames=1, schedule="every", interval=30, unit="generation", epochs=5,
+                       data=("recent", "archive"))
+TAXONS = dataclasses.replace(ICRA, descriptor=TAXONS_SPACE, selection=ReplaceWorst(criterion_kind="alternate", warmup=30))
 
 SERENE = dataclasses.replace(NS, exploitation=ElitistEmitters(), scheduler=Alternating(chunk_size=1000))
 
@@ -53,10 +75,13 @@ class Entry:
     thesis_name: str
     summary: str
     config: SearchConfig
+    #: Environment settings of the runs behind this entry, applied by `qdjax run` where the
+    #: environment has them and the user did not set them.
+    env_defaults: tuple[tuple[str, Any], ...] = ()
 
 
-def _e(name: str, thesis: str, summary: str, config: SearchConfig) -> Entry:
-    return Entry(name, thesis, summary, config)
+def _e(name: str, thesis: str, summary: str, config: SearchConfig, env_defaults: dict | None = None) -> Entry:
+    return Entry(name, thesis, summary, config, tuple(sorted((env_defaults or {}).items())))
 
 
 REGISTRY: dict[str, Entry] = {e.name: e for e in [
@@ -76,12 +101,24 @@ REGISTRY: dict[str, Entry] = {e.name: e for e in [
        dataclasses.replace(NS, archive=Grid(initial=False), exploitation=CMAEmitters(), scheduler=ExploitOnly())),
     _e("moo_nr", "MOO-NR", "NSGA-II on (novelty, reward)",
        dataclasses.replace(NS, selection=NSGA2(objectives=("novelty", "reward")))),
-    _e("taxons", "TAXONS", "NS in an autoencoder's code of the final frame, novelty or surprise each generation",
-       TAXONS),
-    _e("taxo_n", "TAXO-N", "TAXONS selecting on novelty only", dataclasses.replace(TAXONS, selection=Novelty())),
-    _e("taxo_s", "TAXO-S", "TAXONS selecting on surprise only", dataclasses.replace(TAXONS, selection=Surprise())),
+    _e("taxons", "TAXONS", "NS in an autoencoder's code of the final frame, novelty or surprise each generation "
+       "(the ICRA loop)", TAXONS, ICRA_ENV),
+    _e("taxo_n", "TAXO-N", "TAXONS selecting on novelty only",
+       dataclasses.replace(TAXONS, selection=ReplaceWorst(criterion_kind="novelty")), ICRA_ENV),
+    _e("taxo_s", "TAXO-S", "TAXONS selecting on surprise only",
+       dataclasses.replace(TAXONS, selection=ReplaceWorst(criterion_kind="surprise")), ICRA_ENV),
     _e("nt", "NT", "TAXONS' novelty with an untrained, random autoencoder",
-       dataclasses.replace(TAXONS, selection=Novelty(), descriptor=dataclasses.replace(TAXONS.descriptor, train=False))),
+       dataclasses.replace(TAXONS, selection=ReplaceWorst(criterion_kind="novelty"),
+                           descriptor=dataclasses.replace(TAXONS_SPACE, train=False)), ICRA_ENV),
+    _e("ns_icra", "NS (TAXONS chapter)", "NS on the ground-truth descriptor in the ICRA TAXONS loop", ICRA, ICRA_ENV),
+    _e("pns_icra", "PNS (TAXONS chapter)", "PNS (genome as descriptor) in the ICRA TAXONS loop",
+       dataclasses.replace(ICRA, descriptor=GenomeDescriptor()), ICRA_ENV),
+    _e("rns_icra", "RNS (TAXONS chapter)", "RNS in the ICRA TAXONS loop: a random 10-D descriptor at every evaluation",
+       dataclasses.replace(ICRA, descriptor=RandomDescriptor(dim=10)), ICRA_ENV),
+    _e("rs_icra", "RS (TAXONS chapter)", "the ICRA code's random search: 5 random agents per generation, all archived",
+       dataclasses.replace(NS, selection=Offspring(), archive=Random(per_generation=5),
+                           variation=Resample(genes="controller"),
+                           generation=Sizes(population=5, offspring_per_parent=1)), ICRA_ENV),
     _e("serene", "SERENE", "NS exploration + elitist emitters on the rewards found, alternating chunks", SERENE),
     _e("stax", "STAX (= STAX_multi)", "SERENE exploring in a learned space of 5 frames, NSGA-II on (novelty, surprise)",
        STAX),
@@ -111,6 +148,17 @@ def resolve(name: str) -> Entry:
 def configure(name: str, settings: dict[str, Any] | None = None, from_text: bool = False) -> SearchConfig:
     """The composition of a named algorithm with dotted settings applied (not yet validated)."""
     return config_lib.apply_settings(resolve(name).config, settings or {}, from_text=from_text)
+
+
+def env_params(name: str, env_name: str, given: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The environment parameters of a run of `name` on `env_name`: the entry's `env_defaults`
+    that the environment has as fields, overridden by `given` (the user's)."""
+    import envs
+
+    given = dict(given or {})
+    cls = envs.ENVIRONMENTS.get(env_name)
+    fields = {f.name for f in dataclasses.fields(cls)} if cls is not None else set()
+    return {**{k: v for k, v in resolve(name).env_defaults if k in fields}, **given}
 
 
 def build(name: str, task, budget: int, settings: dict[str, Any] | None = None, from_text: bool = False) -> Search:

@@ -9,7 +9,11 @@ best scores, the reward archive's policy).
 
 The archive policy parts decide what a generation stores:
 random  N_Q = `per_generation` offspring drawn uniformly (NS, SERENE, STAX: the authors' code)
-best    the N_Q best offspring by the selection's criterion (TAXONS, ICRA 2020)
+best    the N_Q best offspring by the selection's criterion (TAXONS, ICRA 2020); with `once`,
+        as the ICRA code (core/utils/optimizer.py, commit 8d00ac5d): of the N_Q best, those
+        already in the archive are skipped, i.e. agents not mutated since they were archived
+        (the code compares names; a copy gets a new name, so an unmutated copy of an archived
+        agent is archived again). Needs a selection that keeps agents in their slots.
 grid    MAP-Elites' 50x50 grid over the ground-truth descriptor: every offspring goes to its
         cell if the cell is empty or its reward is >= the elite's (`qdjax.grid`)
 """
@@ -23,7 +27,7 @@ import jax
 import jax.numpy as jnp
 
 from qdjax import grid
-from qdjax.config import Part, check_int, setting
+from qdjax.config import Part, check_int, fail, setting
 from qdjax.individuals import take
 from qdjax.metrics import Field
 from qdjax.selection import top_indices
@@ -92,7 +96,8 @@ class ArchivePolicy(Part):
     needs_criterion: ClassVar[bool] = False
     per_generation: ClassVar[int] = 0
 
-    def init(self, example, capacity: int, task):
+    def init(self, example, capacity: int, task, slots: int = 0):
+        """The empty archive; `slots` is the number of offspring per generation."""
         return empty_archive(example, capacity)
 
     def capacity(self, generations: int, additions: int) -> int:
@@ -174,14 +179,65 @@ class Random(_Picks):
         return jax.random.uniform(key, valid.shape)
 
 
+@flax.struct.dataclass
+class SlotArchive(Archive):
+    """An archive that also remembers, per offspring slot, the genome of the agent there whose
+    archived copy it holds (`Best(once=True)`): an offspring equal to it was not mutated since."""
+
+    last: Any  # (lambda, G)
+    last_valid: Any  # (lambda,)
+
+
 @dataclasses.dataclass(frozen=True)
 class Best(_Picks):
     kind = "best"
     summary = "the N_Q offspring of highest selection criterion per generation (TAXONS, ICRA 2020)"
     needs_criterion = True
+    once: bool = setting(False, "skip agents unchanged since they were archived (the ICRA code's name check); "
+                                "needs selection=replace_worst")
+
+    def validate(self, name: str) -> None:
+        super().validate(name)
+        if not isinstance(self.once, bool):
+            fail(f"{name}.once", self.once, "must be true or false")
+
+    def check(self, search) -> None:
+        if self.once and not search.selection.in_place:
+            fail("archive.once", self.once, f"needs a selection that keeps agents in their slots "
+                                            f"(selection=replace_worst), not {search.selection.kind}")
 
     def scores(self, key, valid, criterion):
         return criterion
+
+    def init(self, example, capacity: int, task, slots: int = 0):
+        base = empty_archive(example, capacity)
+        if not self.once:
+            return base
+        return SlotArchive(data=base.data, count=base.count, dropped=base.dropped,
+                           last=jnp.zeros((slots,) + example.genome.shape, example.genome.dtype),
+                           last_valid=jnp.zeros((slots,), bool))
+
+    def update(self, task, key, state, offspring, valid, criterion):
+        if not self.once:
+            return super().update(task, key, state, offspring, valid, criterion)
+        same = state.last_valid & jnp.all(offspring.genome == state.last, axis=-1)
+        picks, ok = top_indices(criterion, valid, self.per_generation)
+        ok = ok & ~same[picks]
+        new = add(state, take(offspring, picks), ok)
+        archived = jnp.zeros(valid.shape, bool).at[picks].set(ok)
+        keep = same | archived
+        last = jnp.where((keep & valid)[:, None], offspring.genome, state.last)
+        return SlotArchive(data=new.data, count=new.count, dropped=new.dropped, last=last,
+                           last_valid=jnp.where(valid, keep, state.last_valid))
+
+    def insert(self, task, state, items, mask):
+        new, stored = super().insert(task, state, items, mask)
+        if self.once:
+            new = state.replace(data=new.data, count=new.count, dropped=new.dropped)
+        return new, stored
+
+    def saved(self, state) -> Archive:
+        return Archive(data=state.data, count=state.count, dropped=state.dropped) if self.once else state
 
 
 @dataclasses.dataclass(frozen=True)
@@ -191,7 +247,7 @@ class Grid(ArchivePolicy):
     name = "grid"
     initial: bool = setting(True, "store the initial population too (CMA-ME's only seed its emitters)")
 
-    def init(self, example, capacity: int, task):
+    def init(self, example, capacity: int, task, slots: int = 0):
         return grid.empty_grid_archive(example, len(task.descriptor_low))
 
     def capacity(self, generations: int, additions: int) -> int:

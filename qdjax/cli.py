@@ -59,6 +59,9 @@ def _show(name: str) -> None:
     print(f"{entry.name} ({entry.thesis_name}): {entry.summary}")
     for line in config_lib.describe(entry.config, prefix="  "):
         print(line)
+    if entry.env_defaults:
+        given = ", ".join(f"env.{k}={v}" for k, v in entry.env_defaults)
+        print(f"  environment defaults of `qdjax run` (where the environment has them): {given}")
 
 
 def split_settings(algo: str, env_name: str, items: list[str]):

@@ -3,7 +3,10 @@
 ground_truth  the task's hand-designed descriptor of the final state (NS)
 multi_point   the ground-truth descriptor at K = `points` times, concatenated (NS_multi)
 genome        the genome itself (PNS)
-random        a uniform [0, 1)^dim vector per evaluation, drawn once per genome (RNS)
+random        a uniform [0, 1)^dim vector drawn at every evaluation (RNS; the ICRA code's
+              random_bd.py): in the (mu + lambda) loop a genome is evaluated once, so it keeps
+              its vector; in the ICRA loop every agent is re-evaluated each generation and gets
+              a new one, unmutated or not
 learned       autoencoder codes of rendered frames (TAXONS, STAX), trained during the search
 
 A space says what it `needs` from an evaluation (`qdjax.task.Needs`), its `size`, and
@@ -95,7 +98,7 @@ class GenomeDescriptor(DescriptorSpace):
 @dataclasses.dataclass(frozen=True)
 class RandomDescriptor(DescriptorSpace):
     kind = "random"
-    summary = "a uniform [0, 1)^dim vector drawn once per genome (RNS)"
+    summary = "a uniform [0, 1)^dim vector drawn at every evaluation (RNS)"
     dim: int = setting(10, "descriptor size")
 
     def validate(self, name: str) -> None:

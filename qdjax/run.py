@@ -190,7 +190,8 @@ def run_to_dir(
 ) -> dict[str, Any]:
     """The CLI's `run`: validate everything, search, write the run folder; returns the summary.
     `settings` are dotted ({'generation.population': 20}), as text when `from_text`."""
-    env = envs.make_env(env_name, **(env_params or {}))
+    env_params = algorithms.env_params(algo_name, env_name, env_params)  # the entry's env defaults, then the user's
+    env = envs.make_env(env_name, **env_params)
     algo = algorithms.build(algo_name, env, budget, settings, from_text=from_text)
     seeds = [int(s) for s in seeds]
     if not seeds:

@@ -12,9 +12,12 @@ The exploration generation is the same for every algorithm: parents breed offspr
 the exploitation part watches them (SERENE's candidates), novelty is measured against parents,
 offspring, the archive and the exploitation's reference (SERENE's reward archive), the
 selection picks the survivors and the archive policy what is archived. Budgets are exact: the
-last generation of a chunk evaluates only what is left, the rest of it masked out. The
-variation is bound to the task (`Variation.bind`), so that it can follow the controller's
-per-gene rules, and it also draws the initial genomes.
+last generation of a chunk evaluates only what is left, the rest of it masked out. Two flags of
+the selection change this for the ICRA TAXONS loop (`selection.ReplaceWorst`): without
+`parents_in_reference` the parents are left out of the novelty reference (the re-evaluated
+offspring are the population), and with `selects_initial` the evaluated initial population is
+selected and archived as generation 0. The variation is bound to the task (`Variation.bind`),
+so that it can follow the controller's per-gene rules, and it also draws the initial genomes.
 
 Every batch of evaluations is a `request` and an `absorb`, so the same search runs in two ways:
 `step` (evaluation inside the compiled program, `task.evaluate`) and `ask`/`tell` (a simulator
@@ -141,9 +144,10 @@ class Search:
         self.exploitation, self.scheduler = c.exploitation, c.scheduler
         self.variation = c.variation.bind(self.task)  # a variation may read the controller's genes
         self._validate()
-        self.archive_capacity = self.archive_policy.capacity(
-            self.scheduler.max_generations(self) if self.scheduler.explores else 0,
-            self.exploitation.archive_additions(self))
+        generations = self.scheduler.max_generations(self) if self.scheduler.explores else 0
+        if self.selects_initial:
+            generations += 1  # the initial population is selected and archived as generation 0
+        self.archive_capacity = self.archive_policy.capacity(generations, self.exploitation.archive_additions(self))
         self._ask_tell = None
 
     # -- sizes ---------------------------------------------------------------------------------
@@ -187,6 +191,10 @@ class Search:
         the exploitation's sets)."""
         archive_rows = self.archive_policy.rows(self.archive_capacity, self.task)
         return self.pop_size + self.offspring_size + archive_rows + self.exploitation.reference_rows()
+
+    @property
+    def selects_initial(self) -> bool:
+        return self.scheduler.explores and self.selection.selects_initial
 
     @property
     def needs_novelty(self) -> bool:
@@ -257,7 +265,7 @@ class Search:
             novelty=jnp.zeros((self.pop_size,), jnp.float32),
             offspring=zeros_like_batch(example, self.offspring_size),
             offspring_valid=jnp.zeros((self.offspring_size,), bool),
-            archive=self.archive_policy.init(example, self.archive_capacity, self.task),
+            archive=self.archive_policy.init(example, self.archive_capacity, self.task, slots=self.offspring_size),
             descriptor=state,
             exploitation=self.exploitation.init(self, example),
             scheduler=scheduler_lib.init_scheduler(),
@@ -273,11 +281,25 @@ class Search:
         return Request(genomes, jnp.ones((self.pop_size,), bool), k_desc)
 
     def _absorb_init(self, s: SearchState, req: Request, population: Individuals) -> SearchState:
+        k_initial = jax.random.fold_in(s.key, 5)
         s = s.replace(key=jax.random.split(s.key, 3)[0], population=population,
                       progress=s.progress.record(self.task, population, req.valid),
                       archive=self.archive_policy.add_initial(self.task, s.archive, population),
                       control=s.control.replace(phase=jnp.int32(STEP_START)))
+        if self.selects_initial:
+            s = self._select_initial(s, k_initial, population)
         return self.exploitation.after_init(self, s, req.key)
+
+    def _select_initial(self, s: SearchState, key, population: Individuals) -> SearchState:
+        """Generation 0 of a selection that `selects_initial` (the ICRA TAXONS loop): the evaluated
+        initial population is judged, selected and archived as if it were the offspring of a
+        generation without parents (its offspring count equals the population's)."""
+        m = self.pop_size
+        union = concat(population, population)
+        mask = jnp.concatenate([jnp.zeros((m,), bool), jnp.ones((m,), bool)])
+        survivors, nov, archive = self._select(s, key, union, mask, population, jnp.ones((m,), bool))
+        return s.replace(population=take(union, survivors), novelty=nov[survivors], archive=archive,
+                         generation=s.generation + 1)
 
     def init(self, key) -> SearchState:
         """The search after evaluating its initial random population, ready for `step`."""
@@ -307,15 +329,13 @@ class Search:
                 *self.exploitation.reference(s.exploitation)]
         return jnp.concatenate([d for d, _ in sets]), jnp.concatenate([m for _, m in sets])
 
-    def _absorb_generation(self, s: SearchState, req: Request, offspring: Individuals) -> SearchState:
-        key, _, _, k_sel = jax.random.split(s.key, 4)
-        valid, m = req.valid, self.pop_size
-        union = concat(s.population, offspring)
-        mask = jnp.concatenate([jnp.ones((m,), bool), valid])
-        xs = self.exploitation.observe(self, s.exploitation, union, mask, s.generation == 0)
-        s = s.replace(exploitation=xs)
+    def _select(self, s: SearchState, k_sel, union: Individuals, mask, offspring: Individuals, valid):
+        """Novelty, criterion, survivors (indices into union = parents ++ offspring) and the
+        updated archive of one generation."""
+        m = self.pop_size
         if self.needs_novelty:
-            ref, ref_mask = self.exploration_reference(s, union, mask)
+            in_reference = mask if self.selection.parents_in_reference else mask & (jnp.arange(mask.shape[0]) >= m)
+            ref, ref_mask = self.exploration_reference(s, union, in_reference)
             nov = novelty.knn_novelty(union.descriptor, ref, ref_mask, self.k)
         else:
             nov = jnp.zeros(mask.shape, jnp.float32)
@@ -325,6 +345,16 @@ class Search:
         criterion = self.selection.criterion(jax.random.fold_in(k_sel, 1), scores, s.generation)
         survivors = self.selection.survivors(scores, criterion, mask, m)
         archive = self.archive_policy.update(self.task, k_sel, s.archive, offspring, valid, criterion[m:])
+        return survivors, nov, archive
+
+    def _absorb_generation(self, s: SearchState, req: Request, offspring: Individuals) -> SearchState:
+        key, _, _, k_sel = jax.random.split(s.key, 4)
+        valid, m = req.valid, self.pop_size
+        union = concat(s.population, offspring)
+        mask = jnp.concatenate([jnp.ones((m,), bool), valid])
+        xs = self.exploitation.observe(self, s.exploitation, union, mask, s.generation == 0)
+        s = s.replace(exploitation=xs)
+        survivors, nov, archive = self._select(s, k_sel, union, mask, offspring, valid)
         used = valid.sum(dtype=jnp.int32)
         left = s.control.generations_left - 1
         s = s.replace(

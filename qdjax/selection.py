@@ -10,6 +10,12 @@ nsga2      NSGA-II (non-dominated sorting, crowding distance) on named objective
            novelty and reward, STAX on novelty and surprise)
 offspring  the offspring replace the population (random search, with `genome.Resample`)
 archive    parents drawn uniformly from the archive, no population of its own (MAP-Elites)
+replace_worst  the ICRA TAXONS loop (GPaolo/taxons core/utils/optimizer.py and core/rnd_qd.py,
+           commit 8d00ac5d): the whole population is re-evaluated every generation (one
+           mutated copy per agent, `generation.offspring_per_parent = 1`), its novelty is
+           measured against the re-evaluated population (self excluded) and the archive only,
+           and copies of the `copies` best by the criterion replace the `copies` worst before
+           the next mutation; the initial population is selected too (the code's generation 0)
 
 `criterion` is the single score that truncation and `archive.Best` rank by. All objectives are
 maximised. The multi-objective machinery works on padded arrays with a mask: masked-out entries
@@ -28,7 +34,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from qdjax.config import Part, check_number, check_int, fail, setting
+from qdjax.config import Part, check_choice, check_int, check_number, fail, setting
 
 
 def dominance(objectives, mask):
@@ -105,6 +111,15 @@ class Selection(Part):
     needs_novelty: ClassVar[bool] = True
     needs_surprise: ClassVar[bool] = False
     keeps_population: ClassVar[bool] = True  # False: parents come from the archive (MAP-Elites)
+    #: False: the parents are left out of the novelty reference (the ICRA loop's population is
+    #: the re-evaluated offspring).
+    parents_in_reference: ClassVar[bool] = True
+    #: True: the evaluated initial population is selected and archived like a generation's
+    #: offspring (generation 0) before the first generation breeds.
+    selects_initial: ClassVar[bool] = False
+    #: True: the survivor in slot j is offspring j unless replaced, so offspring j of the next
+    #: generation descends from offspring j of this one (what `archive.Best(once=True)` needs).
+    in_place: ClassVar[bool] = False
 
     def criterion(self, key, scores: Scores, generation):
         """The score of truncation and of the archive's `best` policy (novelty by default)."""
@@ -193,3 +208,65 @@ class FromArchive(Selection):
 
     def survivors(self, scores: Scores, criterion, mask, n: int):
         return jnp.arange(n)  # the population is unused: it stays as it was
+
+
+CRITERIA = ("novelty", "surprise", "alternate")
+
+
+def replace_worst(criterion, valid, copies: int):
+    """Survivors (N,) into the evaluated batch: slot j keeps agent j, except that the `copies`
+    lowest valid scores are replaced by copies of the `copies` highest, paired as the code zips
+    them: in the descending sort (stable: ties in index order), `sorted[:Q]` replace
+    `sorted[-Q:]` in order (the best replaces the Q-th lowest, ..., the Q-th best the lowest).
+    Invalid slots keep index j and are never best nor worst."""
+    n = criterion.shape[0]
+    if copies == 0:
+        return jnp.arange(n)
+    best = jnp.argsort(jnp.where(valid, -criterion, jnp.inf), stable=True)[:copies]
+    worst = jnp.argsort(jnp.where(valid, -criterion, -jnp.inf), stable=True)[n - copies:]
+    ok = valid[best] & valid[worst] & (best != worst)
+    return jnp.arange(n).at[jnp.where(ok, worst, n)].set(best, mode="drop")
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplaceWorst(Selection):
+    kind = "replace_worst"
+    summary = "TAXONS' ICRA loop: all agents re-evaluated each generation, copies of the best replace the worst"
+    parents_in_reference = False
+    selects_initial = True
+    in_place = True
+    criterion_kind: str = setting("novelty", "the generation's criterion: novelty, surprise, or alternate "
+                                             "(TAXONS' coin flip after a warm-up)")
+    copies: int = setting(5, "Q, best agents copied over the Q worst each generation")
+    warmup: int = setting(30, "alternate: generations of novelty only before the draws start (the ICRA code)")
+    p_surprise: float = setting(0.5, "alternate: probability of selecting on surprise in a generation")
+
+    @property
+    def needs_surprise(self) -> bool:  # type: ignore[override]
+        return self.criterion_kind != "novelty"
+
+    def validate(self, name: str) -> None:
+        check_choice(f"{name}.criterion_kind", self.criterion_kind, CRITERIA)
+        check_int(f"{name}.copies", self.copies, 0)
+        check_int(f"{name}.warmup", self.warmup, 0)
+        check_number(f"{name}.p_surprise", self.p_surprise, 0.0, 1.0)
+
+    def check(self, search) -> None:
+        if search.offspring_size != search.pop_size:
+            fail("generation.offspring_per_parent", search.config.generation.offspring_per_parent,
+                 "must be 1 with selection=replace_worst: every agent is re-evaluated as its one offspring")
+        if 2 * self.copies > search.pop_size:
+            fail("selection.copies", self.copies, f"must be <= half the population ({search.pop_size})")
+
+    def criterion(self, key, scores: Scores, generation):
+        if self.criterion_kind == "novelty":
+            return scores.novelty
+        if self.criterion_kind == "surprise":
+            return scores.surprise
+        # The code: novelty while step_count < warmup, then np.random.uniform() <= 0.5 -> novelty.
+        use_surprise = (generation >= self.warmup) & (jax.random.uniform(key) < self.p_surprise)
+        return jnp.where(use_surprise, scores.surprise, scores.novelty)
+
+    def survivors(self, scores: Scores, criterion, mask, n: int):
+        m = mask.shape[0] - n  # parents, then the n re-evaluated agents
+        return m + replace_worst(criterion[m:], mask[m:], self.copies)

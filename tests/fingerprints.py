@@ -33,6 +33,7 @@ RUNS = {
     "rs": (420, {"generation.population": 20}), "moo_nr": (420, NS_SMALL),  # (random search has no sigma)
     "me": (2550, {}), "cma_me": (2000, {"generation.population": 4}),
     "taxons": (420, TAXONS), "taxo_n": (420, TAXONS), "taxo_s": (420, TAXONS), "nt": (420, TAXONS),
+    "ns_icra": (420, NS_SMALL), "pns_icra": (420, NS_SMALL), "rns_icra": (420, NS_SMALL), "rs_icra": (420, {}),
     "serene": (2000, SERENE_SMALL),
     **{name: (1000, {**SERENE_SMALL, **LEARNED}) for name in
        ("stax", "stax_single", "stax_alt_multi", "stax_alt_single", "stax_nt", "stax_nt_reset", "stax_reset")},

@@ -61,7 +61,7 @@ def test_show_prints_the_composition_and_every_setting(capsys):
 @pytest.mark.parametrize(
     "argv,message",
     [
-        (["run", "nope", "hardmaze"], "unknown algorithm 'nope'; valid: cma_me, me, moo_nr, ns, ns_multi, nt, pns, rns, rs, serene, stax,"),
+        (["run", "nope", "hardmaze"], "unknown algorithm 'nope'; valid: cma_me, me, moo_nr, ns, ns_icra, ns_multi, nt, pns, pns_icra, rns, rns_icra, rs, rs_icra, serene, stax,"),
         (["run", "ns", "mars"], "unknown environment 'mars'; valid: billiard, collectball, curling, hardmaze, point2d, redundant_arm"),
         (["run", "ns", "hardmaze", "--set", "bogus=1"], "unknown setting 'bogus'"),
         (["run", "ns", "hardmaze", "--set", "k=10"], "unknown setting 'k'; did you mean generation.k?"),
