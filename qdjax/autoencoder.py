@@ -3,11 +3,18 @@
 Both read 64x64x3 frames in [0, 1] (NHWC) and use 4x4 kernels, stride 2, padding 1, SELU
 everywhere except the decoder's output (ReLU, so reconstructions are non-negative).
 
-TAXONS (ICRA 2020): encoder conv [32, 128, 128, 64] with BatchNorm, FC [1024, 256, 10]; decoder
-FC [256, 512] -> (4, 4, 32) -> transposed conv [64, 32, 32, 3] (BatchNorm after each but the
-output layer).
-STAX: encoder conv [32, 64, 32, 16] -> linear 256 -> 10 (SELU on the code too, as in the authors'
-code); decoder linear 10 -> 256 -> (4, 4, 16) -> transposed conv [32, 64, 32, 3]; no BatchNorm.
+taxons (ICRA 2020, as GPaolo/taxons core/metrics/ae.py builds it): no biases; encoder conv
+[32, 128, 128, 64], each Conv -> SELU -> BatchNorm, FC [1024, 256, 10]; decoder FC [256, 512] ->
+(4, 4, 32) -> BatchNorm before each transposed conv [64, 32, 32, 3] (4 BatchNorms).
+taxons_text: the thesis text's reading (our earlier one): biases, Conv -> BatchNorm -> SELU,
+BatchNorm after the first 3 transposed convs.
+stax: encoder conv [32, 64, 32, 16] -> linear 256 -> 10 (SELU on the code too, as in the authors'
+code); decoder linear 10 -> 256 -> (4, 4, 16) -> transposed conv [32, 64, 32, 3]; biases, no
+BatchNorm.
+
+Initialisation (`init`): torch, PyTorch's defaults as both codes (PyTorch) left them: weights
+and biases U(-1/sqrt(fan_in), 1/sqrt(fan_in)), with PyTorch's fan_in (a transposed conv's is
+out_channels x 16); flax: lecun_normal weights, zero biases (qdjax's earlier default).
 
 The loss is the mean over samples of each frame's mean squared error; the per-frame error is
 the surprise. Training is optax Adam (lr 1e-3) over minibatches of 128 drawn from a padded
@@ -27,7 +34,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-KINDS = ("taxons", "stax")
+KINDS = ("taxons", "taxons_text", "stax")
+#: Initialisations: torch = PyTorch's defaults (the authors' code), flax = lecun_normal, zero biases.
+INITS = ("torch", "flax")
 CODE_SIZE = 10
 BATCH_SIZE = 128
 
@@ -51,16 +60,35 @@ def _conv2d(x, kernel, stride: int, pad: int):
                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
+def _initializers(init: str, fan_in: int):
+    """(kernel_init, bias_init) of one layer. torch: PyTorch's default reset_parameters, i.e.
+    kaiming_uniform(a=sqrt(5)) for the weight, which is U(-1/sqrt(fan_in), 1/sqrt(fan_in)), and
+    the same bound for the bias; flax: lecun_normal weights and zero biases. `fan_in` is
+    PyTorch's (weight.size(1) x kernel area): in_channels x 16 for Conv2d, out_channels x 16 for
+    ConvTranspose2d (its weight is (in, out, kh, kw)), in_features for Linear."""
+    if init == "flax":
+        return nn.initializers.lecun_normal(), nn.initializers.zeros
+    bound = 1.0 / np.sqrt(fan_in)
+
+    def uniform(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+    return uniform, uniform
+
+
 class Conv(nn.Module):
     """Conv2d(k=4, stride=2, padding=1): halves height and width."""
 
     features: int
+    use_bias: bool = True
+    weight_init: str = "torch"  # INITS (not `init`: that is flax.linen.Module.init)
 
     @nn.compact
     def __call__(self, x):
-        w = self.param("kernel", nn.initializers.lecun_normal(), (4, 4, x.shape[-1], self.features))
-        b = self.param("bias", nn.initializers.zeros, (self.features,))
-        return _conv2d(x, w, 2, 1) + b
+        kernel_init, bias_init = _initializers(self.weight_init, 16 * x.shape[-1])
+        w = self.param("kernel", kernel_init, (4, 4, x.shape[-1], self.features))
+        y = _conv2d(x, w, 2, 1)
+        return y + self.param("bias", bias_init, (self.features,)) if self.use_bias else y
 
 
 # Which of the 4 kernel taps output phase p (0: even, 1: odd) applies at input offset d - 1.
@@ -75,31 +103,101 @@ class Deconv(nn.Module):
     the same 4x4 kernel parameters, and no lhs-dilated convolution (slow on XLA:CPU)."""
 
     features: int
+    use_bias: bool = True
+    weight_init: str = "torch"
 
     @nn.compact
     def __call__(self, x):
         cin = x.shape[-1]
-        w = self.param("kernel", nn.initializers.lecun_normal(), (4, 4, cin, self.features))
-        b = self.param("bias", nn.initializers.zeros, (self.features,))
+        kernel_init, bias_init = _initializers(self.weight_init, 16 * self.features)  # PyTorch: out_channels x 16
+        w = self.param("kernel", kernel_init, (4, 4, cin, self.features))
         ky, kx = np.broadcast_arrays(_TAP[:, None, :, None], _TAP[None, :, None, :])  # (py, px, dy, dx)
         used = (ky >= 0) & (kx >= 0)
         k = w[np.maximum(ky, 0), np.maximum(kx, 0)] * used[..., None, None]  # (2, 2, 3, 3, cin, cout)
         y = _conv2d(x, k.transpose(2, 3, 4, 0, 1, 5).reshape(3, 3, cin, 4 * self.features), 1, 1)
         n, h, wd, _ = y.shape
         y = y.reshape(n, h, wd, 2, 2, self.features).transpose(0, 1, 3, 2, 4, 5)
-        return y.reshape(n, 2 * h, 2 * wd, self.features) + b
+        y = y.reshape(n, 2 * h, 2 * wd, self.features)
+        return y + self.param("bias", bias_init, (self.features,)) if self.use_bias else y
+
+
+class Linear(nn.Module):
+    """A fully connected layer (flax.linen.Dense's parameters, PyTorch's Linear initialisation
+    with init=torch)."""
+
+    features: int
+    use_bias: bool = True
+    weight_init: str = "torch"
+
+    @nn.compact
+    def __call__(self, x):
+        kernel_init, bias_init = _initializers(self.weight_init, x.shape[-1])
+        y = x @ self.param("kernel", kernel_init, (x.shape[-1], self.features))
+        return y + self.param("bias", bias_init, (self.features,)) if self.use_bias else y
+
+
+def _norm():
+    """PyTorch's BatchNorm2d defaults: momentum 0.1 (flax: 0.9 kept), eps 1e-5, scale 1, bias 0."""
+    return nn.BatchNorm(momentum=0.9, epsilon=1e-5)
 
 
 class TaxonsAE(nn.Module):
+    """The ICRA code's ConvAE (GPaolo/taxons core/metrics/ae.py, 8d00ac5d): no layer has a bias;
+    encoder Conv -> SELU -> BatchNorm (x4), then Linear -> SELU (x3, the code included); decoder
+    Linear -> SELU (x2), reshape, then BatchNorm before each of the 4 transposed convolutions,
+    SELU after each but the last (ReLU)."""
+
     code_size: int = CODE_SIZE
+    weight_init: str = "torch"
 
     def setup(self):
-        self.enc_convs = [Conv(f) for f in (32, 128, 128, 64)]
-        self.enc_norms = [nn.BatchNorm(momentum=0.9) for _ in range(4)]
-        self.enc_fcs = [nn.Dense(f) for f in (1024, 256, self.code_size)]
-        self.dec_fcs = [nn.Dense(f) for f in (256, 512)]
-        self.dec_convs = [Deconv(f) for f in (64, 32, 32, 3)]
-        self.dec_norms = [nn.BatchNorm(momentum=0.9) for _ in range(3)]
+        self.enc_convs = [Conv(f, False, self.weight_init) for f in (32, 128, 128, 64)]
+        self.enc_norms = [_norm() for _ in range(4)]
+        self.enc_fcs = [Linear(f, False, self.weight_init) for f in (1024, 256, self.code_size)]
+        self.dec_fcs = [Linear(f, False, self.weight_init) for f in (256, 512)]
+        self.dec_norms = [_norm() for _ in range(4)]
+        self.dec_convs = [Deconv(f, False, self.weight_init) for f in (64, 32, 32, 3)]
+
+    def encode(self, x, train: bool = False, mask=None):
+        m = None if mask is None else mask[:, None, None, None]
+        for conv, norm in zip(self.enc_convs, self.enc_norms):
+            x = norm(nn.selu(conv(x)), use_running_average=not train, mask=m)
+        x = x.reshape((x.shape[0], -1))
+        for fc in self.enc_fcs:
+            x = nn.selu(fc(x))
+        return x
+
+    def decode(self, z, train: bool = False, mask=None):
+        m = None if mask is None else mask[:, None, None, None]
+        for fc in self.dec_fcs:
+            z = nn.selu(fc(z))
+        y = z.reshape((z.shape[0], 4, 4, 32))
+        for i, (norm, conv) in enumerate(zip(self.dec_norms, self.dec_convs)):
+            y = conv(norm(y, use_running_average=not train, mask=m))
+            y = nn.relu(y) if i == 3 else nn.selu(y)
+        return y
+
+    def __call__(self, x, train: bool = False, mask=None):
+        z = self.encode(x, train, mask)
+        return z, self.decode(z, train, mask)
+
+
+class TaxonsTextAE(nn.Module):
+    """autoencoder=taxons_text: the TAXONS AE as the thesis text reads ("a batch normalization
+    operation is applied after each convolutional layer") and qdjax had it before: biases,
+    Conv -> BatchNorm -> SELU in the encoder, BatchNorm after the decoder's first 3 transposed
+    convolutions (3 in all)."""
+
+    code_size: int = CODE_SIZE
+    weight_init: str = "torch"
+
+    def setup(self):
+        self.enc_convs = [Conv(f, True, self.weight_init) for f in (32, 128, 128, 64)]
+        self.enc_norms = [_norm() for _ in range(4)]
+        self.enc_fcs = [Linear(f, True, self.weight_init) for f in (1024, 256, self.code_size)]
+        self.dec_fcs = [Linear(f, True, self.weight_init) for f in (256, 512)]
+        self.dec_convs = [Deconv(f, True, self.weight_init) for f in (64, 32, 32, 3)]
+        self.dec_norms = [_norm() for _ in range(3)]
 
     def encode(self, x, train: bool = False, mask=None):
         m = None if mask is None else mask[:, None, None, None]
@@ -126,13 +224,16 @@ class TaxonsAE(nn.Module):
 
 
 class StaxAE(nn.Module):
+    """The STAX code's ConvAE (GPaolo/STAX core/auto_encoders/ae.py, bias=True)."""
+
     code_size: int = CODE_SIZE
+    weight_init: str = "torch"
 
     def setup(self):
-        self.enc_convs = [Conv(f) for f in (32, 64, 32, 16)]
-        self.enc_fc = nn.Dense(self.code_size)
-        self.dec_fc = nn.Dense(256)
-        self.dec_convs = [Deconv(f) for f in (32, 64, 32, 3)]
+        self.enc_convs = [Conv(f, True, self.weight_init) for f in (32, 64, 32, 16)]
+        self.enc_fc = Linear(self.code_size, True, self.weight_init)
+        self.dec_fc = Linear(256, True, self.weight_init)
+        self.dec_convs = [Deconv(f, True, self.weight_init) for f in (32, 64, 32, 3)]
 
     def encode(self, x, train: bool = False, mask=None):
         for conv in self.enc_convs:
@@ -151,10 +252,16 @@ class StaxAE(nn.Module):
         return z, self.decode(z, train, mask)
 
 
-def make_module(kind: str) -> nn.Module:
+MODULES = {"taxons": TaxonsAE, "taxons_text": TaxonsTextAE, "stax": StaxAE}
+
+
+def make_module(kind: str, init: str = "torch") -> nn.Module:
+    """The autoencoder `kind` with initialisation `init` (which only matters to `init_ae`)."""
     if kind not in KINDS:
         raise ValueError(f"autoencoder {kind!r}; valid: {', '.join(KINDS)}")
-    return TaxonsAE() if kind == "taxons" else StaxAE()
+    if init not in INITS:
+        raise ValueError(f"autoencoder init {init!r}; valid: {', '.join(INITS)}")
+    return MODULES[kind](weight_init=init)
 
 
 @flax.struct.dataclass
@@ -167,8 +274,9 @@ class AEState:
 OPTIMIZER = optax.adam(1e-3)
 
 
-def init_ae(kind: str, key) -> AEState:
-    variables = make_module(kind).init(key, jnp.zeros((2, 64, 64, 3)))
+def init_ae(kind: str, key, init: str = "torch") -> AEState:
+    """A freshly initialised autoencoder (`init`: see INITS) with its Adam state."""
+    variables = make_module(kind, init).init(key, jnp.zeros((2, 64, 64, 3)))
     params = variables["params"]
     return AEState(params=params, batch_stats=variables.get("batch_stats", {}), opt_state=OPTIMIZER.init(params))
 

@@ -120,7 +120,10 @@ class Learned(DescriptorSpace):
     kind = "learned"
     summary = "autoencoder codes of rendered frames (TAXONS, STAX); surprise = reconstruction error"
     learned = True
-    autoencoder: str = setting("stax", "architecture: taxons (ICRA 2020, BatchNorm) or stax")
+    autoencoder: str = setting("stax", "architecture: taxons (the ICRA code's, BatchNorm, no biases), taxons_text "
+                                       "(the thesis text's reading, qdjax's earlier one) or stax")
+    ae_init: str = setting("torch", "initialisation: torch (PyTorch's defaults, the authors' code) or flax "
+                                 "(lecun_normal weights, zero biases: qdjax's earlier default)")
     frames: int = setting(1, "frames per evaluation: 1 = the final frame, 5 = STAX's samples")
     train: bool = setting(True, "false: an untrained, randomly initialised autoencoder (NT, STAX-NT)")
     reset: bool = setting(False, "re-initialise the autoencoder at each training time (the _reset ablations)")
@@ -134,6 +137,7 @@ class Learned(DescriptorSpace):
 
     def validate(self, name: str) -> None:
         check_choice(f"{name}.autoencoder", self.autoencoder, ae_lib.KINDS)
+        check_choice(f"{name}.ae_init", self.ae_init, ae_lib.INITS)
         check_int(f"{name}.frames", self.frames, 1)
         check_choice(f"{name}.schedule", self.schedule, ("every", "growing"))
         check_int(f"{name}.interval", self.interval, 1)
@@ -159,7 +163,7 @@ class Learned(DescriptorSpace):
         return Needs(frames=self.frames)
 
     def space(self, task) -> learned.LearnedSpace:
-        return learned.LearnedSpace(task, self.autoencoder, self.frames)
+        return learned.LearnedSpace(task, self.autoencoder, self.frames, self.ae_init)
 
     def size(self, task) -> int:
         return ae_lib.CODE_SIZE * self.frames

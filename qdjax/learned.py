@@ -34,8 +34,9 @@ def frame_chunk() -> int:
 @dataclasses.dataclass(frozen=True)
 class LearnedSpace:
     task: Any  # renders frames: task.render(render_state) -> (64, 64, 3)
-    kind: str  # autoencoder: "taxons" or "stax"
+    kind: str  # autoencoder: ae_lib.KINDS
     n_frames: int  # frames recorded per rollout (1: the final frame, TAXONS and STAX_single)
+    init: str = "torch"  # the autoencoder's initialisation: ae_lib.INITS
 
     @property
     def descriptor_size(self) -> int:
@@ -124,7 +125,7 @@ class Learner:
 def init_learner(space: LearnedSpace, key, buffer: int, render_state_size: int) -> Learner:
     status = AEStatus(since=jnp.int32(0), interval=jnp.int32(1), trainings=jnp.int32(0), epochs=jnp.int32(0),
                       loss=jnp.float32(0), validation=jnp.float32(0))
-    return Learner(ae=ae_lib.init_ae(space.kind, key), status=status,
+    return Learner(ae=ae_lib.init_ae(space.kind, key, space.init), status=status,
                    frames=jnp.zeros((buffer, space.n_frames, render_state_size), jnp.float32),
                    frames_mask=jnp.zeros((buffer,), bool), cursor=jnp.int32(0))
 
@@ -151,7 +152,7 @@ def update(space: LearnedSpace, part, learner: Learner, key, render_states, mask
     k_reset, k_train = jax.random.split(key)
     ae = learner.ae
     if part.reset:
-        fresh = ae_lib.init_ae(space.kind, k_reset)
+        fresh = ae_lib.init_ae(space.kind, k_reset, space.init)
         ae = jax.tree.map(lambda a, b: jnp.where(due, a, b), fresh, ae)
     epochs, loss, val = st.epochs, st.loss, st.validation
     if part.train:

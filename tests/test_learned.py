@@ -40,6 +40,8 @@ def dense_params(n_in, n_out):
 
 
 def test_parameter_counts_match_the_architectures():
+    # taxons_text (the text's reading; the ICRA code's bias-free "taxons" is counted in
+    # tests/test_autoencoder_fidelity.py)
     taxons = (conv_params(3, 32) + conv_params(32, 128) + conv_params(128, 128) + conv_params(128, 64)
               + 2 * (32 + 128 + 128 + 64)  # encoder BatchNorm scale and bias
               + dense_params(4 * 4 * 64, 1024) + dense_params(1024, 256) + dense_params(256, 10)
@@ -50,7 +52,7 @@ def test_parameter_counts_match_the_architectures():
             + dense_params(4 * 4 * 16, 10) + dense_params(10, 256)
             + conv_params(16, 32) + conv_params(32, 64) + conv_params(64, 32) + conv_params(32, 3))
     assert (taxons, stax) == (1_994_157, 156_189)
-    for kind, expected in (("taxons", taxons), ("stax", stax)):
+    for kind, expected in (("taxons_text", taxons), ("stax", stax)):
         s = ae_lib.init_ae(kind, jax.random.key(0))
         assert ae_lib.count_params(s.params) == expected
         frames = jax.random.uniform(jax.random.key(1), (3, 64, 64, 3))
