@@ -68,6 +68,19 @@ STAX = dataclasses.replace(SERENE, descriptor=STAX_SPACE, selection=NSGA2(object
 STAX_ALT = dataclasses.replace(STAX, selection=Alternate(warmup=30))
 SINGLE = dataclasses.replace(STAX_SPACE, frames=1)
 
+# The STAX chapter's TAXONS baseline, as the STAX code runs it (core/searcher.py exp_type
+# TAXONS, core/evolvers/taxons.py TaxonsSearch, parameters.py): NS's (mu + lambda) loop with
+# 200 offspring, a random archive of 5 per generation and sigma 0.05 on every gene; each
+# generation draws novelty or surprise (no warm-up) for truncation; the STAX autoencoder of the
+# final frame (samples_per_traj = 1), trained after exploration chunks 1, 3, 6, ... of 1000
+# evaluations (the STAX schedule, counted in chunks by the same scheduler as SERENE's, with
+# nothing to exploit) for at most 101 epochs (`while epoch <= max_training_epochs = 100`, the
+# increment first) with a 20% validation split and early stopping, on archive + population +
+# offspring (no reward archive without emitters).
+TAXONS_STAX = dataclasses.replace(
+    NS, descriptor=dataclasses.replace(STAX_SPACE, frames=1, epochs=101, data=("archive", "population", "offspring")),
+    selection=Alternate(warmup=0), scheduler=Alternating(chunk_size=1000))
+
 
 @dataclasses.dataclass(frozen=True)
 class Entry:
@@ -119,6 +132,8 @@ REGISTRY: dict[str, Entry] = {e.name: e for e in [
        dataclasses.replace(NS, selection=Offspring(), archive=Random(per_generation=5),
                            variation=Resample(genes="controller"),
                            generation=Sizes(population=5, offspring_per_parent=1)), ICRA_ENV),
+    _e("taxons_stax", "TAXONS (STAX chapter)", "TAXONS as the STAX code runs it: NS's loop, random archive, the STAX "
+       "autoencoder of the final frame trained after chunks 1, 3, 6, ...", TAXONS_STAX),
     _e("serene", "SERENE", "NS exploration + elitist emitters on the rewards found, alternating chunks", SERENE),
     _e("stax", "STAX (= STAX_multi)", "SERENE exploring in a learned space of 5 frames, NSGA-II on (novelty, surprise)",
        STAX),

@@ -35,6 +35,7 @@ RUNS = {
     "taxons": (420, TAXONS), "taxo_n": (420, TAXONS), "taxo_s": (420, TAXONS), "nt": (420, TAXONS),
     "ns_icra": (420, NS_SMALL), "pns_icra": (420, NS_SMALL), "rns_icra": (420, NS_SMALL), "rs_icra": (420, {}),
     "serene": (2000, SERENE_SMALL),
+    "taxons_stax": (1000, {**NS_SMALL, **LEARNED, "scheduler.chunk_size": 120}),
     **{name: (1000, {**SERENE_SMALL, **LEARNED}) for name in
        ("stax", "stax_single", "stax_alt_multi", "stax_alt_single", "stax_nt", "stax_nt_reset", "stax_reset")},
 }

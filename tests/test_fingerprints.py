@@ -9,7 +9,7 @@ import pytest
 
 from fingerprints import OUT, RUNS, fingerprint
 
-LEARNED = {"taxons", "taxo_n", "taxo_s", "nt"} | {n for n in RUNS if n.startswith("stax")}
+LEARNED = {"taxons", "taxo_n", "taxo_s", "nt", "taxons_stax"} | {n for n in RUNS if n.startswith("stax")}
 
 
 @pytest.fixture(scope="module")

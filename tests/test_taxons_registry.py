@@ -86,3 +86,51 @@ def test_rns_redraws_at_every_evaluation():
     d0, d1 = np.asarray(parents.descriptor)[same], np.asarray(s.offspring.descriptor)[same]
     assert np.all(np.abs(d0 - d1).max(axis=1) > 0)
     assert d1.min() >= 0 and d1.max() < 1 and d1.shape[1] == 10
+
+
+def test_taxons_stax_composition_and_show(capsys):
+    """The STAX chapter's TAXONS (STAX code: searcher.py exp_type TAXONS, evolvers/taxons.py,
+    parameters.py): NS's loop and sizes, random archive of 5, sigma 0.05 on all genes, novelty
+    or surprise drawn every generation, the STAX AE of the final frame on STAX's chunk schedule,
+    <= 101 epochs, 20% validation, archive + population + offspring."""
+    from qdjax.cli import main
+    from qdjax.exploitation import NoExploitation
+    from qdjax.scheduler import Alternating
+    from qdjax.selection import Alternate
+
+    c = algorithms.resolve("taxons_stax").config
+    assert (c.generation.population, c.generation.offspring_per_parent, c.generation.k) == (100, 2, 15)
+    assert c.archive == Random(per_generation=5)
+    assert c.variation == Gaussian(sigma=0.05, gene_prob=1.0, agent_prob=1.0)
+    assert c.selection == Alternate(warmup=0, p_surprise=0.5)
+    assert c.scheduler == Alternating(chunk_size=1000) and isinstance(c.exploitation, NoExploitation)
+    d = c.descriptor
+    assert (d.autoencoder, d.ae_init, d.frames, d.schedule, d.unit, d.epochs, d.validation, d.data, d.train) == (
+        "stax", "torch", 1, "growing", "chunk", 101, 0.2, ("archive", "population", "offspring"), True)
+    assert algorithms.resolve("taxons_stax").env_defaults == ()
+    main(["show", "taxons_stax"])
+    out = capsys.readouterr().out
+    assert out.startswith("taxons_stax (TAXONS (STAX chapter)):")
+    for line in ("descriptor.autoencoder = stax", "descriptor.epochs = 101", "descriptor.unit = chunk",
+                 "selection = alternate", "selection.warmup = 0", "archive = random", "scheduler.chunk_size = 1000"):
+        assert line in out, line
+
+
+def test_taxons_stax_tiny_run_trains_after_chunks_1_and_3():
+    """Chunks of 60 evaluations with 10 agents and 20 offspring: the initial 10 count in chunk 1
+    (the STAX code's budget_chunk -= pop_size), so the chunks end at 70, 130, 190, 250
+    evaluations; the autoencoder trains after chunks 1 and 3."""
+    algo = qdjax.make("taxons_stax", envs.make_env("point2d"), 250, generation={"population": 10, "k": 5},
+                      scheduler={"chunk_size": 60}, descriptor={"epochs": 2})
+    assert algo.n_steps == 4
+    s = jax.jit(algo.init)(jax.random.key(0))
+    step = jax.jit(algo.step)
+    evaluations, trainings = [], []
+    for _ in range(algo.n_steps):
+        s, m = step(s)
+        evaluations.append(int(m["evaluations"]))
+        trainings.append(int(m["ae_trainings"]))
+    assert evaluations == [70, 130, 190, 250]
+    assert trainings == [1, 1, 2, 2]
+    assert int(s.archive.count) == 5 * 12  # 12 generations, 5 random offspring each
+    assert np.isfinite(np.asarray(s.population.surprise)).all()
