@@ -3,7 +3,10 @@
 ground_truth  the task's hand-designed descriptor of the final state (NS)
 multi_point   the ground-truth descriptor at K = `points` times, concatenated (NS_multi)
 genome        the genome itself (PNS)
-random        a uniform [0, 1)^dim vector per evaluation, drawn once per genome (RNS)
+random        a uniform [0, 1)^dim vector drawn at every evaluation (RNS; the ICRA code's
+              random_bd.py): in the (mu + lambda) loop a genome is evaluated once, so it keeps
+              its vector; in the ICRA loop every agent is re-evaluated each generation and gets
+              a new one, unmutated or not
 signature     the truncated signature of the trajectory, accumulated inside the rollout (SIGN, TIME-SIGN)
 learned       autoencoder codes of rendered frames (TAXONS, STAX), trained during the search
 
@@ -99,7 +102,7 @@ class GenomeDescriptor(DescriptorSpace):
 @dataclasses.dataclass(frozen=True)
 class RandomDescriptor(DescriptorSpace):
     kind = "random"
-    summary = "a uniform [0, 1)^dim vector drawn once per genome (RNS)"
+    summary = "a uniform [0, 1)^dim vector drawn at every evaluation (RNS)"
     dim: int = setting(10, "descriptor size")
 
     def validate(self, name: str) -> None:
@@ -145,7 +148,10 @@ class Learned(DescriptorSpace):
     kind = "learned"
     summary = "autoencoder codes of rendered frames (TAXONS, STAX); surprise = reconstruction error"
     learned = True
-    autoencoder: str = setting("stax", "architecture: taxons (ICRA 2020, BatchNorm) or stax")
+    autoencoder: str = setting("stax", "architecture: taxons (the ICRA code's, BatchNorm, no biases), taxons_text "
+                                       "(the thesis text's reading, qdjax's earlier one) or stax")
+    ae_init: str = setting("torch", "initialisation: torch (PyTorch's defaults, the authors' code) or flax "
+                                 "(lecun_normal weights, zero biases: qdjax's earlier default)")
     frames: int = setting(1, "frames per evaluation: 1 = the final frame, 5 = STAX's samples")
     train: bool = setting(True, "false: an untrained, randomly initialised autoencoder (NT, STAX-NT)")
     reset: bool = setting(False, "re-initialise the autoencoder at each training time (the _reset ablations)")
@@ -159,6 +165,7 @@ class Learned(DescriptorSpace):
 
     def validate(self, name: str) -> None:
         check_choice(f"{name}.autoencoder", self.autoencoder, ae_lib.KINDS)
+        check_choice(f"{name}.ae_init", self.ae_init, ae_lib.INITS)
         check_int(f"{name}.frames", self.frames, 1)
         check_choice(f"{name}.schedule", self.schedule, ("every", "growing"))
         check_int(f"{name}.interval", self.interval, 1)
@@ -184,7 +191,7 @@ class Learned(DescriptorSpace):
         return Needs(frames=self.frames)
 
     def space(self, task) -> learned.LearnedSpace:
-        return learned.LearnedSpace(task, self.autoencoder, self.frames)
+        return learned.LearnedSpace(task, self.autoencoder, self.frames, self.ae_init)
 
     def size(self, task) -> int:
         return ae_lib.CODE_SIZE * self.frames

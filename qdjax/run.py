@@ -131,7 +131,8 @@ def run_to_dir(
     """The CLI's `run`: validate everything, search, write the run folder; returns the summary.
     `settings` are dotted ({'generation.population': 20}), as text when `from_text`. Raises
     ValueError for bad input (nothing on disk changed) and `Stopped` after a signal."""
-    env = envs.make_env(env_name, **(env_params or {}))
+    env_params = algorithms.env_params(algo_name, env_name, env_params)  # the entry's env defaults, then the user's
+    env = envs.make_env(env_name, **env_params)
     algo = algorithms.build(algo_name, env, budget, settings, from_text=from_text)
     seeds = check_seeds(seeds)
     if chunk_steps is not None:
