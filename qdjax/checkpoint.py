@@ -6,8 +6,18 @@ config.json). Loading checks all three against the run being resumed and refuses
 difference: another configuration, another version, or a state whose fields or shapes differ
 (a new field, a k=10 checkpoint resumed as k=15, ...). An unreadable file (truncated, empty,
 not an npz) is refused with the same kind of message. Typed PRNG keys are stored as their raw
-key data. npz rather than orbax-checkpoint: one file written atomically with the other results
+key data.
+
+States sharded over devices are saved gathered, real seeds only (`Runner.gather`: the padding
+slots are not part of the run), and restored re-sharded (`Runner.place` pads them again and
+`jax.device_put`s them to the mesh's NamedSharding), so a checkpoint does not depend on the
+device count it was written with: a 4-device run resumes on 1 device, or on 3.
+
+npz rather than orbax-checkpoint: one file written atomically with the other results
 (`qdjax.io`), readable with numpy alone, and no asynchronous machinery to wait for at exit.
+Orbax's strength, each device writing its own shards of a huge array in parallel, buys nothing
+here: a search state is megabytes, the seeds' rows are independent, and the file must hold only
+the real seeds, whatever the padding of the run that wrote it.
 """
 from __future__ import annotations
 

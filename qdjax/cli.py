@@ -4,7 +4,8 @@
 `--set` reaches every setting of an algorithm's parts (`--set selection.warmup=10`), swaps a
 part for another kind (`--set scheduler=ucb`), or sets the environment's parameters with an
 `env.` prefix (`--set env.episode_length=500`); everything is checked before anything is
-written or compiled.
+written or compiled. `--devices N` spreads the seeds over the first N local devices (default:
+all of them; see `qdjax.runner`).
 """
 from __future__ import annotations
 
@@ -40,6 +41,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="override a setting of the algorithm, or of the environment with env.KEY")
     r.add_argument("--overwrite", action="store_true", help="replace the results in a non-empty --out")
     r.add_argument("--resume", action="store_true", help="continue from --out's checkpoint")
+    r.add_argument("--devices", type=int, default=None, metavar="N",
+                   help="spread the seeds over the first N local devices (default: all of them); the results "
+                        "are the same for any N")
     r.add_argument("--chunk", type=int, default=None, help="steps per compiled chunk (default: about 2%% of the run)")
     r.add_argument("--checkpoint-every", type=float, default=60.0, metavar="SECONDS",
                    help="write checkpoint.npz at least this often (default 60); SIGINT / SIGTERM also checkpoint")
@@ -115,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
             args.algo, args.env, args.budget, range(args.first_seed, args.first_seed + args.seeds), args.out,
             settings=settings, env_params=env_params, overwrite=args.overwrite, resume=args.resume,
             progress=not args.no_progress, chunk_steps=args.chunk, plots=not args.no_plots, from_text=True,
-            checkpoint_seconds=args.checkpoint_every,
+            checkpoint_seconds=args.checkpoint_every, devices=args.devices,
         )
     except ValueError as e:
         print(f"qdjax: error: {e}", file=sys.stderr)
@@ -136,7 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     cov = ", ".join(f"{c:.2f}" for c in summary["coverage"])
     print(f"{summary['algo']} on {summary['env']}: coverage {cov} % (seeds {summary['seeds']}); "
           f"{sum(summary['evaluations'])} evaluations in {summary['wall_seconds']:.1f} s "
-          f"({summary['evals_per_second']:.0f}/s on {summary['device']})")
+          f"({summary['evals_per_second']:.0f}/s on {summary['device']}"
+          f"{' x ' + str(summary['n_devices']) if summary['n_devices'] > 1 else ''})")
     print(f"results in {args.out}/ ({', '.join(summary['files'])})")
     return 0
 

@@ -9,6 +9,7 @@ summary.json. Every file is written atomically (`qdjax.io`).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
 
 import jax
@@ -97,8 +98,12 @@ def time_coverage_analysis(out: Path, env, algo, archive, history: History, seed
     return files
 
 
-def write_results(out: Path, env, algo, config, state, history: History, wall: float, compile_seconds: float, plots: bool):
+def write_results(out: Path, env, algo, config, state, history: History, wall: float, compile_seconds: float,
+                  plots: bool, devices: Sequence[jax.Device] | None = None):
+    """Write the run's files from the real seeds' state and history; `devices` (default: the
+    first device) are recorded in summary.json."""
     seeds = config["seeds"]
+    devices = list(devices) if devices else jax.devices()[:1]
     n_areas = len(env.reward_radii)
     h = history.arrays
     qio.write_csv(out / "metrics.csv", *metrics_table(history, seeds, algo.fields))
@@ -148,7 +153,9 @@ def write_results(out: Path, env, algo, config, state, history: History, wall: f
         "wall_seconds": round(wall, 3),
         "compile_seconds": round(compile_seconds, 3),
         "evals_per_second": round(float(evaluations.sum()) / wall, 2),
-        "device": device_name(),
+        "device": device_name(devices[0]),
+        "devices": [str(d) for d in devices],
+        "n_devices": len(devices),
         "files": files + ["summary.json"],
     }
     qio.write_json(out / "summary.json", summary)

@@ -9,6 +9,11 @@ with a progress line and runs under `Interrupts`: SIGINT / SIGTERM stop it at th
 a checkpoint (`Stopped`), checkpoints are also written every `checkpoint_seconds`, and a finished
 run is reported as finished rather than recomputed. A folder without summary.json is an
 unfinished run.
+
+Devices: the seeds are spread over `devices` (default all local devices; see `qdjax.runner`).
+Checkpoints hold the real seeds only, gathered on the host, and are padded and re-sharded when
+loaded: a run checkpointed on 4 devices resumes on 1 (or 3), and the device count is not part
+of config.json (it does not change the results, only where they are computed).
 """
 from __future__ import annotations
 
@@ -31,7 +36,17 @@ from qdjax import io as qio
 from qdjax.config import fail
 from qdjax.progressbar import CompileReport, ProgressBar
 from qdjax.results import CHECKPOINT, write_results
-from qdjax.runner import History, Interrupts, Runner, Stopped, device_name, run_search, seed_map  # noqa: F401
+from qdjax.runner import (  # noqa: F401
+    History,
+    Interrupts,
+    Runner,
+    Stopped,
+    device_name,
+    padded_seeds,
+    run_search,
+    seed_map,
+    select_devices,
+)
 
 #: What a run writes: --overwrite removes these (and nothing else) from the folder.
 RUN_FILES = ("config.json", "metrics.csv", "summary.json", CHECKPOINT, "time_coverage.csv")
@@ -102,9 +117,12 @@ def available_memory() -> tuple[int, str]:
     return 2**63 - 1, "unknown"
 
 
-def check_memory(algo, n_seeds: int) -> None:
-    """Refuse a run whose state alone (twice: the step keeps the previous one) exceeds memory."""
-    need, (have, what) = 2 * state_bytes(algo, n_seeds), available_memory()
+def check_memory(algo, n_seeds: int, n_devices: int = 1) -> None:
+    """Refuse a run whose state alone (twice: the step keeps the previous one) exceeds memory:
+    an accelerator's for its share of the (padded) seeds, the host's for all of them."""
+    slots = padded_seeds(n_seeds, n_devices)
+    on_host = jax.devices()[0].platform == "cpu"
+    need, (have, what) = 2 * state_bytes(algo, slots if on_host else slots // n_devices), available_memory()
     if need > have:
         gib = lambda b: f"{b / 2**30:.1f} GiB"
         raise ValueError(f"budget={algo.budget} with {n_seeds} seed(s) needs about {gib(need)} for the search state "
@@ -127,13 +145,16 @@ def run_to_dir(
     checkpoint_seconds: float = 60.0,
     plots: bool = True,
     from_text: bool = False,
+    devices: int | Sequence[jax.Device] | None = None,
 ) -> dict[str, Any]:
     """The CLI's `run`: validate everything, search, write the run folder; returns the summary.
-    `settings` are dotted ({'generation.population': 20}), as text when `from_text`. Raises
+    `settings` are dotted ({'generation.population': 20}), as text when `from_text`. `devices`:
+    a number of local devices, the devices themselves, or None for all local devices. Raises
     ValueError for bad input (nothing on disk changed) and `Stopped` after a signal."""
     env = envs.make_env(env_name, **(env_params or {}))
     algo = algorithms.build(algo_name, env, budget, settings, from_text=from_text)
     seeds = check_seeds(seeds)
+    chosen = select_devices(devices)
     if chunk_steps is not None:
         config_lib.check_int("--chunk", chunk_steps, 1)
     config_lib.check_number("--checkpoint-every", checkpoint_seconds, 0.0)
@@ -146,9 +167,9 @@ def run_to_dir(
         "seeds": seeds,
         "settings": config_lib.to_dict(algo.config),
     }
-    check_memory(algo, len(seeds))
+    check_memory(algo, len(seeds), min(len(chosen), len(seeds)))
     check_out_dir(out, overwrite, resume)
-    runner = Runner(algo, seeds, chunk_steps)
+    runner = Runner(algo, seeds, chunk_steps, chosen)
     resumed = None
     if resume:
         previous = out / "config.json"
@@ -180,14 +201,14 @@ def run_to_dir(
             elapsed_before = 0.0
         else:
             state, arrays, elapsed_before = resumed
-            history = History(arrays)
+            state, history = runner.place(state), History(arrays)
             done = int(history.final("evaluations").min())
             if progress:
                 print(f"resuming {out}: {done} of {budget} evaluations per seed done", file=sys.stderr, flush=True)
         last_save = [time.perf_counter()]
 
         def save(state, history):
-            checkpoint.save(out / CHECKPOINT, state, history.arrays, elapsed_before + time.perf_counter() - start,
+            checkpoint.save(out / CHECKPOINT, runner.gather(state), history.arrays, elapsed_before + time.perf_counter() - start,
                             config, qdjax.__version__)
             last_save[0] = time.perf_counter()
 
@@ -209,5 +230,7 @@ def run_to_dir(
             raise Stopped(stop.received, int(history.final("evaluations").min()))
     jax.block_until_ready(state)
     wall = elapsed_before + time.perf_counter() - start
+    state = runner.gather(state)  # the real seeds: padding never reaches a file
     checkpoint.save(out / CHECKPOINT, state, history.arrays, wall, config, qdjax.__version__)
-    return write_results(out, env, algo, config, state, history, wall, runner.compile_seconds, plots)
+    return write_results(out, env, algo, config, state, history, wall, runner.compile_seconds, plots,
+                         devices=runner.devices)

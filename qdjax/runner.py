@@ -1,4 +1,5 @@
-"""Running a search for many seeds at once: the compiled program, its history, interruptions.
+"""Running a search for many seeds at once: the compiled program, its devices, its history,
+interruptions.
 
 The search is compiled once: `vmap` over seeds of a `lax.scan` over a chunk of steps; the host
 only loops over chunks to collect metrics (`History`), report progress and checkpoint.
@@ -6,6 +7,19 @@ Compilation runs in a worker thread so that the main thread can report it ("comp
 curling... 41 s") and react to SIGINT / SIGTERM at once (`Interrupts`): during compilation there
 is nothing to save and the process exits; during the run the current chunk finishes, the caller
 checkpoints, and `Stopped` tells it why.
+
+Seeds across devices: with several devices the seed axis lies on a 1-D mesh (axis "seeds") and
+each device runs the same per-device program, `vmap` over its own seeds, under `jax.shard_map`:
+nothing crosses devices inside a step. (Under plain GSPMD sharding, a `vmap` of a while loop with
+a per-seed predicate would all-reduce the predicate across devices at every iteration.) S seeds
+on D devices fill ceil(S / D) * D slots; the extra slots run copies of the last seed and are
+dropped on the host (`Runner.gather`, `Runner.history_of`), so no output ever holds them. With
+one device the program is today's plain `vmap` (or a squeeze for one seed), with no mesh at all.
+
+A seed's results do not depend on the device count as such: a device running k seeds runs the
+program of one device running k seeds. They can differ in the last float bits from a run with
+another number of seeds per device, as `--seeds 6` and `--seeds 1` on one device already do:
+XLA:CPU sums a short minor axis (`x.sum(-1)`) in an order that depends on the batch shape.
 """
 from __future__ import annotations
 
@@ -22,11 +36,15 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+AXIS = "seeds"  # the mesh axis that the seeds lie on
 
 
-def device_name() -> str:
-    """The accelerator's name, or the CPU's model and core count."""
-    d = jax.devices()[0]
+def device_name(d: jax.Device | None = None) -> str:
+    """The accelerator's name, or the CPU's model and core count (of `d`, default the first)."""
+    d = d if d is not None else jax.devices()[0]
     if d.platform != "cpu":
         return f"{d.platform}: {d.device_kind}"
     model = "unknown CPU"
@@ -76,6 +94,44 @@ def seed_map(fn, n_seeds: int, in_axes=0):
         return jax.tree.map(lambda x: x[None], fn(*squeezed))
 
     return single
+
+
+def select_devices(devices: int | Sequence[jax.Device] | None = None) -> list[jax.Device]:
+    """The devices of a run: all local devices of the default backend (None), the first N of
+    them (an int), or the given ones. Raises a one-line ValueError naming --devices."""
+    local = jax.local_devices()
+    if devices is None:
+        return list(local)
+    if isinstance(devices, (int, np.integer)) and not isinstance(devices, bool):
+        if not 1 <= int(devices) <= len(local):
+            raise ValueError(f"--devices={devices} is invalid: must be an integer >= 1 and <= {len(local)} "
+                             f"(the local {local[0].platform} devices)")
+        return list(local[: int(devices)])
+    chosen = list(devices)
+    if not chosen or not all(isinstance(d, jax.Device) for d in chosen) or len(set(chosen)) != len(chosen):
+        raise ValueError(f"--devices={devices!r} is invalid: must be a number of devices or distinct jax devices")
+    return chosen
+
+
+def padded_seeds(n_seeds: int, n_devices: int) -> int:
+    """Slots for n_seeds on n_devices: the seed count rounded up to a multiple of the devices."""
+    return math.ceil(n_seeds / n_devices) * n_devices
+
+
+def _real_rows(x, n: int):
+    """Rows 0 .. n-1 of an array split over devices along axis 0, copied from the shards that
+    hold them (padding rows stay on the devices)."""
+    is_key = jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+    data = jax.random.key_data(x) if is_key else x
+    parts, seen = [], set()
+    for shard in sorted(data.addressable_shards, key=lambda sh: sh.index[0].start or 0):
+        start = shard.index[0].start or 0
+        if start in seen or start >= n:  # (a replica of rows already taken, or only padding)
+            continue
+        seen.add(start)
+        parts.append(np.asarray(shard.data)[: n - start])
+    rows = np.concatenate(parts, axis=0)
+    return jax.random.wrap_key_data(rows, impl=jax.random.key_impl(x)) if is_key else rows
 
 
 class Stopped(Exception):
@@ -143,13 +199,30 @@ def _in_thread(work: Callable, on_wait: Callable[[float], None] | None = None, t
 
 
 class Runner:
-    """Compiled init / metrics / chunk functions for one algorithm over a fixed set of seeds."""
+    """Compiled init / metrics / chunk functions for one algorithm over a fixed set of seeds.
 
-    def __init__(self, algo, seeds: Sequence[int], chunk_steps: int | None = None):
+    `devices`: see `select_devices` (default: all local devices). A run never uses more devices
+    than it has seeds. On one device the state lives there as today; on several, states passed
+    to and returned by `init` / `advance` are padded and sharded ("device states"): `gather`
+    makes the host copy of the real seeds, `place` the device state of such a copy. `sharded`
+    forces the mesh path on one device (a benchmark's comparison), or plain vmap on several
+    (False: then only the first device is used)."""
+
+    def __init__(self, algo, seeds: Sequence[int], chunk_steps: int | None = None,
+                 devices: int | Sequence[jax.Device] | None = None, sharded: bool | None = None):
         self.algo, self.seeds = algo, [int(s) for s in seeds]
         n = algo.n_steps
         self.chunk_steps = int(chunk_steps or max(1, min(n, math.ceil(n / 50))))
         self.compile_seconds = 0.0
+        n_seeds = len(self.seeds)
+        chosen = select_devices(devices)
+        if sharded is None:  # (one device that is not the default one: a 1-device mesh pins it)
+            sharded = (len(chosen) > 1 and n_seeds > 1) or chosen[0] != jax.devices()[0]
+        self.sharded = bool(sharded)
+        # More devices than seeds would only run padding.
+        self.devices = chosen[: min(len(chosen), n_seeds)] if self.sharded else chosen[:1]
+        self.slots = padded_seeds(n_seeds, len(self.devices)) if self.sharded else n_seeds
+        per_device = self.slots // len(self.devices)
 
         def chunk(state, n_active):
             def body(s, i):
@@ -159,21 +232,80 @@ class Runner:
 
             return jax.lax.scan(body, state, jnp.arange(self.chunk_steps))
 
-        n_seeds = len(self.seeds)
-        self._init = jax.jit(seed_map(algo.init, n_seeds))
-        self._metrics = jax.jit(seed_map(algo.metrics, n_seeds))
-        # No buffer donation: the previous state must stay valid until the next chunk's metrics
-        # are in, so that an interruption at any point can checkpoint a consistent pair.
-        self._chunk = jax.jit(seed_map(chunk, n_seeds, in_axes=(0, None)))
+        if not self.sharded:
+            self.mesh = self.sharding = None
+            self._init = jax.jit(seed_map(algo.init, n_seeds))
+            self._metrics = jax.jit(seed_map(algo.metrics, n_seeds))
+            # No buffer donation: the previous state must stay valid until the next chunk's metrics
+            # are in, so that an interruption at any point can checkpoint a consistent pair.
+            self._chunk = jax.jit(seed_map(chunk, n_seeds, in_axes=(0, None)))
+        else:
+            self.mesh = Mesh(np.asarray(self.devices), (AXIS,))
+            self.sharding = NamedSharding(self.mesh, P(AXIS))
+            whole = NamedSharding(self.mesh, P())
+
+            def on_mesh(fn, in_specs, in_shardings):
+                # Each device runs `fn` for its own `per_device` seeds (the same program as one
+                # device's plain vmap); the outputs stay split over the devices. check_vma off: the
+                # algorithms' code is not written for varying-axis types (a scan's carry made from
+                # constants would need a pcast), and nothing in it talks across devices.
+                local = jax.shard_map(fn, mesh=self.mesh, in_specs=in_specs, out_specs=P(AXIS), check_vma=False)
+                return jax.jit(local, in_shardings=in_shardings, out_shardings=self.sharding)
+
+            self._init = on_mesh(seed_map(algo.init, per_device), P(AXIS), self.sharding)
+            self._metrics = on_mesh(seed_map(algo.metrics, per_device), P(AXIS), self.sharding)
+            self._chunk = on_mesh(seed_map(chunk, per_device, in_axes=(0, None)), (P(AXIS), P()),
+                                  (self.sharding, whole))
+            self._n_active_sharding = whole
         self._compiled = None
-        self.latest = None  # (state, history) after the last completed chunk
+        self.latest = None  # (device state, history) after the last completed chunk
 
     def keys(self):
-        return jax.vmap(jax.random.key)(jnp.asarray(self.seeds, jnp.uint32))
+        """The PRNG keys of the seeds; on a mesh padded with copies of the last one, and sharded."""
+        seeds = self.seeds + self.seeds[-1:] * (self.slots - len(self.seeds))
+        keys = jax.vmap(jax.random.key)(jnp.asarray(seeds, jnp.uint32))
+        return keys if self.sharding is None else jax.device_put(keys, self.sharding)
 
     def state_shapes(self):
-        """The shapes and dtypes of the state `init` returns (nothing is computed)."""
-        return jax.eval_shape(self._init, self.keys())
+        """The shapes and dtypes of the real seeds' state (a checkpoint's; nothing is computed)."""
+        keys = jax.vmap(jax.random.key)(jnp.asarray(self.seeds, jnp.uint32))
+        return jax.eval_shape(seed_map(self.algo.init, len(self.seeds)), keys)
+
+    def _device_shapes(self):
+        shapes = jax.eval_shape(self._init, self.keys())
+        if self.sharding is None:
+            return shapes
+        return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.sharding), shapes)
+
+    def _n_active(self, n: int):
+        n = jnp.int32(n)
+        return n if self.sharding is None else jax.device_put(n, self._n_active_sharding)
+
+    def gather(self, tree):
+        """The real seeds of a device state (or metrics) on the host. On one device: unchanged.
+        On a mesh: numpy arrays (typed PRNG keys stay keys) of the first S slots, read shard by
+        shard so that the padding slots are never copied."""
+        if self.sharding is None:
+            return tree
+        return jax.tree.map(lambda x: _real_rows(x, len(self.seeds)), tree)
+
+    def place(self, tree):
+        """The device state of a host state of the real seeds (a checkpoint's): padded with
+        copies of the last seed and sharded. On one device: unchanged."""
+        if self.sharding is None:
+            return tree
+        extra = self.slots - len(self.seeds)
+
+        def pad(x):
+            if extra == 0:
+                return x
+            return jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)], axis=0)
+
+        return jax.device_put(jax.tree.map(pad, tree), self.sharding)
+
+    def history_of(self, metrics) -> dict[str, np.ndarray]:
+        """Metrics of the device state as numpy arrays of the real seeds."""
+        return jax.tree.map(np.asarray, self.gather(metrics))
 
     def compile(self, on_wait: Callable[[float], None] | None = None) -> None:
         """Compile init, metrics and the chunk (in a worker thread: see `Interrupts`)."""
@@ -181,10 +313,9 @@ class Runner:
             return
 
         def work():
-            keys = self.keys()
-            state = jax.eval_shape(self._init, keys)
+            keys, state = self.keys(), self._device_shapes()
             return (self._init.lower(keys).compile(), self._metrics.lower(state).compile(),
-                    self._chunk.lower(state, jnp.int32(0)).compile())
+                    self._chunk.lower(state, self._n_active(0)).compile())
 
         t = time.perf_counter()
         self._compiled = _in_thread(work, on_wait)
@@ -194,7 +325,7 @@ class Runner:
         self.compile()
         init, metrics, _ = self._compiled
         state = init(self.keys())
-        return state, History.from_metrics(metrics(state))
+        return state, History.from_metrics(self.history_of(metrics(state)))
 
     def advance(self, state, history: History, progress=None, on_chunk=None, should_stop=None):
         """Run the remaining steps; `on_chunk(state, history)` after each chunk; stops early
@@ -207,8 +338,8 @@ class Runner:
             if should_stop is not None and should_stop():
                 break
             n = min(self.chunk_steps, self.algo.n_steps - history.steps)
-            new_state, metrics = chunk(state, jnp.int32(n))
-            history = history.extend(jax.tree.map(np.asarray, metrics), n)
+            new_state, metrics = chunk(state, self._n_active(n))
+            history = history.extend(self.history_of(metrics), n)
             state = new_state
             self.latest = (state, history)
             if progress is not None:
@@ -222,13 +353,15 @@ class Runner:
         return history.steps >= self.algo.n_steps or bool(history.final("evaluations").min() >= self.algo.budget)
 
 
-def run_search(algo, seeds: Sequence[int], chunk_steps: int | None = None, progress: bool = False):
-    """Run `algo` to its budget for every seed; returns (final states, History, Runner)."""
+def run_search(algo, seeds: Sequence[int], chunk_steps: int | None = None, progress: bool = False,
+               devices: int | Sequence[jax.Device] | None = None):
+    """Run `algo` to its budget for every seed; returns (final states of the real seeds, History,
+    Runner). `devices` as `Runner`'s."""
     from qdjax.progressbar import ProgressBar
 
-    runner = Runner(algo, seeds, chunk_steps)
+    runner = Runner(algo, seeds, chunk_steps, devices)
     state, history = runner.init()
     bar = ProgressBar(algo.budget, f"{len(runner.seeds)} seed(s)", enabled=progress)
     state, history = runner.advance(state, history, bar)
     bar.close()
-    return state, history, runner
+    return runner.gather(state), history, runner
