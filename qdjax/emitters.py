@@ -106,7 +106,7 @@ def empty_emitters(example: Individuals, capacity: int, pop_size: int, window: i
 
 def initial_sigma(genomes, candidate_mask, others_mask, fallback: float):
     """sigma_i = min distance from genome i to every other genome of the set / 3 (fallback if 0)."""
-    d2 = jnp.square(genomes[:, None, :] - genomes[None, :, :]).sum(-1)
+    d2 = novelty_lib.ordered_sum(jnp.square(genomes[:, None, :] - genomes[None, :, :]))
     n = genomes.shape[0]
     d2 = jnp.where(others_mask[None, :] & ~jnp.eye(n, dtype=bool), d2, jnp.inf)
     sigma = jnp.sqrt(jnp.min(d2, axis=1)) / 3.0

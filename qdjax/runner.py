@@ -16,10 +16,10 @@ on D devices fill ceil(S / D) * D slots; the extra slots run copies of the last 
 dropped on the host (`Runner.gather`, `Runner.history_of`), so no output ever holds them. With
 one device the program is today's plain `vmap` (or a squeeze for one seed), with no mesh at all.
 
-A seed's results do not depend on the device count as such: a device running k seeds runs the
-program of one device running k seeds. They can differ in the last float bits from a run with
-another number of seeds per device, as `--seeds 6` and `--seeds 1` on one device already do:
-XLA:CPU sums a short minor axis (`x.sum(-1)`) in an order that depends on the batch shape.
+A seed's results do not depend on the device count: a device running k seeds runs the program
+of one device running k seeds, and a seed's arithmetic does not depend on k either (tested on
+the CPU for NS and SERENE: the short sums that XLA:CPU ordered by batch shape are written out
+left to right, `novelty.ordered_sum`).
 """
 from __future__ import annotations
 

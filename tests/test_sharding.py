@@ -1,5 +1,5 @@
 """Seeds across devices: 4 forced CPU devices in a child process (tests/sharding_check.py) give
-the same results as 1 device, a 4-device checkpoint resumes on 1 device, padding seeds reach no
+bitwise the same results as 1 device, a 4-device checkpoint resumes on 1 device, padding seeds reach no
 output; and --devices is checked before anything is written."""
 from __future__ import annotations
 
@@ -41,16 +41,12 @@ def test_four_devices_equal_one_device_bitwise_for_the_same_per_device_batch(rep
         assert sum(r["emitters_created"]) > 0  # the emitters ran
 
 
-def test_four_devices_equal_separate_single_seed_runs(report):
-    # NS: bitwise. SERENE: every integer array equal (the same archives, emitters and counts),
-    # floats within a few ulps: XLA:CPU sums a short minor axis (`x.sum(-1)` of 3 or 16 terms)
-    # in an order that depends on the batch shape, so vmap over 2 seeds and a single seed's
-    # program differ in the last bit; the same holds for --seeds 6 against --seeds 1 on one
-    # device, without any sharding.
-    assert [s["differ"] for s in report["ns"]["singles"]] == [[]] * 6
-    for s in report["serene"]["singles"]:
-        assert s["max_abs_difference"] < 1e-5, s
-        assert not [d for d in s["differ"] if d.endswith(("count", "mask", "valid", "active", "evaluations"))], s
+@pytest.mark.parametrize("algo", ["ns", "serene"])
+def test_four_devices_equal_separate_single_seed_runs_bitwise(report, algo):
+    # A seed's program under vmap over 2 seeds and alone: every state and history array equal.
+    # (This needs `novelty.ordered_sum`: XLA:CPU's `x.sum(-1)` over a short axis adds in an order
+    # that depends on the batch shape, and SERENE's emitters then differed in the last bits.)
+    assert [s["differ"] for s in report[algo]["singles"]] == [[]] * 6
 
 
 def test_padding_seeds_never_reach_an_output(report):
