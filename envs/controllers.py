@@ -129,7 +129,7 @@ class Genes:
         return int(self.normal.shape[0])
 
     @staticmethod
-    def group(n: int, init="normal", per_gene: bool = True, clip="bounds") -> "Genes":
+    def group(n: int, init="normal", per_gene: bool = True, clip="bounds") -> Genes:
         """n genes alike: init "normal", ("uniform", a, b) or ("constant", c); clip "bounds"
         (the search's), None (unclipped) or (low, high)."""
         if init == "normal":
@@ -143,7 +143,7 @@ class Genes:
         return Genes(full(normal, bool), full(a), full(b), full(per_gene, bool), full(lo), full(hi))
 
     @staticmethod
-    def concat(groups) -> "Genes":
+    def concat(groups) -> Genes:
         return Genes(*(np.concatenate([getattr(g, f.name) for g in groups]) for f in dataclasses.fields(Genes)))
 
 

@@ -70,6 +70,6 @@ if __name__ == "__main__":
     for name in names:
         data = {k: v for k, v in data.items() if not k.startswith(f"{name}/")}
         data.update(fingerprint(name))
+        OUT.parent.mkdir(exist_ok=True)
+        np.savez_compressed(OUT, **data)  # after each entry: a long regeneration keeps what it did
         print(name, "done", flush=True)
-    OUT.parent.mkdir(exist_ok=True)
-    np.savez_compressed(OUT, **data)
