@@ -14,8 +14,12 @@ $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 
+# iisignature (the signatures' independent reference in the tests) builds from source against the
+# installed numpy; where it cannot build, those comparisons skip.
 $(VENV)/.installed: pyproject.toml | $(BIN)/activate
 	$(BIN)/python -m pip install -q -e '.[test]'
+	$(BIN)/python -m pip install -q wheel && $(BIN)/python -m pip install -q --no-build-isolation iisignature==0.24 \
+		|| echo "iisignature did not build: tests/test_signatures.py will skip its comparisons"
 	touch $@
 
 demo: $(VENV)/.installed

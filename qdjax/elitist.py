@@ -97,7 +97,9 @@ class ElitistEmitters(Exploitation):
             fail("scheduler", search.scheduler.kind, "elitist emitters need a scheduler with a chunk_size")
         if chunk < self.bootstrap_cost:
             fail("scheduler.chunk_size", chunk, f"must be >= the cost of one bootstrap ({self.bootstrap_cost} "
-                 "evaluations), or no emitter could ever start")
+                 f"evaluations: exploitation.population={self.population} x (1 + exploitation.bootstrap_generations="
+                 f"{self.bootstrap_generations} x exploitation.offspring_per_parent={self.offspring_per_parent})), "
+                 "or no emitter could ever start")
 
     def resolved(self, budget: int) -> ElitistEmitters:
         """The automatic settings made explicit."""

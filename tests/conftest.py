@@ -38,3 +38,30 @@ def _cpu_only():
     # Tests are CPU-sized; keep accidental GPU runs deterministic in the same way.
     jax.config.update("jax_default_matmul_precision", "highest")
     yield
+
+
+# The long integration tests (seconds measured on the 2-core CI machine under load, 2026-12-15),
+# run by `make test-slow` and CI rather than by `make test`; each test file says what they check.
+SLOW_TESTS = {
+    "test_sharding.py": None,  # every test: 4 forced devices in a child process (~130 s to compile)
+    "test_serene.py::test_run_spends_the_budget_exactly_for_every_scheduler": 69,
+    "test_serene.py::test_one_emitter_at_a_time_with_e1_and_several_with_e4": 46,
+    "test_serene.py::test_vmap_over_seeds_equals_separate_runs": 42,
+    "test_serene.py::test_emitters_climb_to_the_centre_of_a_reward_area": 36,
+    "test_serene.py::test_without_reward_serene_is_ns_generation_for_generation": 35,
+    "test_taxons_registry.py::test_taxons_stax_tiny_run_trains_after_chunks_1_and_3": 50,
+    "test_taxons_registry.py::test_cli_applies_and_records_the_env_defaults": 24,
+    "test_table_box2d.py::test_ball_pinned_between_link_and_wall_is_held_by_friction": 44,
+    "test_autoencoder_fidelity.py::test_icra_taxons_layers_parameters_and_order": 42,
+    "test_examples.py::test_own_task_and_ask_tell_give_the_readme_numbers": 35,
+    "test_signature_descriptors.py::test_signature_searches_run_with_the_thesis_sizes": 33,
+    "test_cli.py::test_every_algorithm_family_runs_on_every_env_through_the_cli[collectball]": 46,
+    "test_search.py::test_ask_tell_equals_step_over_a_whole_run[serene]": 39,
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        file, _, name = item.nodeid.rpartition("/")[2].partition("::")
+        if file in SLOW_TESTS and (SLOW_TESTS[file] is None) or f"{file}::{name}" in SLOW_TESTS:
+            item.add_marker(pytest.mark.slow)

@@ -100,7 +100,9 @@ def test_ask_tell_equals_step_over_a_whole_run(name, budget, settings):
     stepped, m_step = step_run(algo, key)
     told, m_tell, batches = ask_tell_run(algo, key)
     assert_same_search(stepped, told, algo)
-    chex.assert_trees_all_equal(stepped.archive, told.archive)  # every archived field, bitwise
+    # Every archived field: genomes bitwise, outcomes to float32 rounding (numpy vs jnp arithmetic).
+    chex.assert_trees_all_equal(stepped.archive.data.genome, told.archive.data.genome)
+    chex.assert_trees_all_close(stepped.archive, told.archive, rtol=1e-6, atol=1e-6)
     assert float(m_step.coverage) == float(m_tell.coverage)
     if name == "serene":
         assert int(m_tell.emitters_created) > 0 and batches > budget // 200  # emitter batches were asked
