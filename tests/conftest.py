@@ -57,6 +57,14 @@ SLOW_TESTS = {
     "test_signature_descriptors.py::test_signature_searches_run_with_the_thesis_sizes": 33,
     "test_cli.py::test_every_algorithm_family_runs_on_every_env_through_the_cli[collectball]": 46,
     "test_search.py::test_ask_tell_equals_step_over_a_whole_run[serene]": 39,
+    # Learned spaces (a clean 2-core machine, no other load): each compiles a whole learned search.
+    "test_learned.py::test_public_api_jit_and_vmap_over_seeds": 129,
+    "test_learned.py::test_stax_reencodes_everything_stored": 124,
+    "test_learned.py::test_cli_writes_learned_analysis": 62,
+    "test_learned.py::test_stax_with_an_untrained_ae_and_no_reward_runs": 62,
+    "test_learned.py::test_stax_right_after_training_matches_fresh_encode": 61,
+    "test_learned.py::test_taxons_descriptors_equal_a_fresh_encode_after_training": 57,
+    "test_learned.py::test_nt_never_changes_its_autoencoder": 35,
 }
 
 
