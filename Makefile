@@ -3,12 +3,12 @@
 #   make demo-stax   a short STAX run on Curling (10,000 evaluations; about 6 minutes on 2 cores)
 #   make test   the test suite without the tests marked slow (about 12 minutes on 2 cores)
 #   make test-slow   the slow tests: multi-seed searches, the table envs through the CLI, learned fingerprints
-#   make ci     what CI runs on a clean clone: lint, every test, the API docs
+#   make all-tests   make test and make test-slow
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo demo-stax test test-slow lint docs ci bench clean
+.PHONY: demo demo-stax test test-slow all-tests lint docs bench clean
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -31,7 +31,8 @@ demo-stax: $(VENV)/.installed
 
 # The learned-space tests run in their own process: their autoencoder programs would otherwise
 # add to the memory that the rest of the suite's compiled programs keep (CI has 24 GiB).
-test: $(VENV)/.installed
+# The README's test command, and what CI runs (.ci/run): lint, the API docs, the tests not marked slow.
+test: lint docs
 	$(BIN)/python -m pytest -q -m "not slow" --durations=15 --ignore=tests/test_learned.py
 	$(BIN)/python -m pytest -q -m "not slow" --durations=10 tests/test_learned.py
 
@@ -47,7 +48,7 @@ docs: $(VENV)/.installed
 	$(BIN)/pdoc -o docs/api qdjax envs 2>&1 | tee $(VENV)/pdoc.log
 	@! grep -qi "warn\|error" $(VENV)/pdoc.log || (echo "pdoc warned: see above"; exit 1)
 
-ci: lint test test-slow docs
+all-tests: test test-slow
 
 bench: $(VENV)/.installed
 	$(BIN)/python benchmarks/throughput.py
