@@ -35,9 +35,8 @@ def squash(x):
     return jnp.tanh(0.5 * x)
 
 
-@dataclasses.dataclass(frozen=True)
-class MLPController:
-    """Fully connected network with layer sizes (inputs, hidden..., outputs)."""
+class _Layered:
+    """What every layered network shares: layer sizes (inputs, hidden..., outputs), checked."""
 
     layer_sizes: tuple[int, ...]
 
@@ -46,17 +45,24 @@ class MLPController:
             raise ValueError(f"layer_sizes={self.layer_sizes}: need at least two sizes >= 1")
 
     @property
-    def genome_size(self) -> int:
-        s = self.layer_sizes
-        return sum(a * b + 1 for a, b in zip(s[:-1], s[1:]))
-
-    @property
     def input_size(self) -> int:
         return self.layer_sizes[0]
 
     @property
     def output_size(self) -> int:
         return self.layer_sizes[-1]
+
+
+@dataclasses.dataclass(frozen=True)
+class MLPController(_Layered):
+    """Fully connected network with layer sizes (inputs, hidden..., outputs)."""
+
+    layer_sizes: tuple[int, ...]
+
+    @property
+    def genome_size(self) -> int:
+        s = self.layer_sizes
+        return sum(a * b + 1 for a, b in zip(s[:-1], s[1:]))
 
     def decode(self, genome) -> list[tuple[Any, Any]]:
         """[(weights (in, out), scalar bias), ...] from a flat genome."""
@@ -148,7 +154,7 @@ class Genes:
 
 
 @dataclasses.dataclass(frozen=True)
-class TaxonsMLP:
+class TaxonsMLP(_Layered):
     """TAXONS' neural agent: layer sizes (inputs, hidden..., outputs), one bias per neuron,
     sigmoid hidden layers, tanh output times `output_scale`, zero after the action length.
     Genome: per layer its weights (inputs x outputs, row-major) then its biases; the action
@@ -162,8 +168,7 @@ class TaxonsMLP:
     output_scale: float = 5.0
 
     def __post_init__(self):
-        if len(self.layer_sizes) < 2 or any(int(s) < 1 for s in self.layer_sizes):
-            raise ValueError(f"layer_sizes={self.layer_sizes}: need at least two sizes >= 1")
+        super().__post_init__()
         if int(self.horizon) < 1:
             raise ValueError(f"horizon={self.horizon}: must be >= 1")
 
@@ -171,14 +176,6 @@ class TaxonsMLP:
     def genome_size(self) -> int:
         s = self.layer_sizes
         return sum(a * b + b for a, b in zip(s[:-1], s[1:])) + 1
-
-    @property
-    def input_size(self) -> int:
-        return self.layer_sizes[0]
-
-    @property
-    def output_size(self) -> int:
-        return self.layer_sizes[-1]
 
     @property
     def genes(self) -> Genes:

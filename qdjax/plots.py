@@ -68,12 +68,17 @@ def coverage_figure(history_arrays: dict[str, np.ndarray], seeds, title: str):
     mean, std = cov.mean(0), cov.std(0)
     ax.plot(ev[0], mean, color="k", lw=1.8, label="mean")
     ax.fill_between(ev[0], mean - std, mean + std, color="k", alpha=0.12)
-    ax.set_xlabel("evaluations")
-    ax.set_ylabel("coverage (%)")
-    ax.set_title(title, fontsize=10)
+    _label(ax, "evaluations", "coverage (%)", title, 10)
+    return fig
+
+
+def _label(ax, xlabel: str, ylabel: str, title: str, title_size: int) -> None:
+    """The axes' labels, title, grid and legend, alike in every curve figure."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=title_size)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    return fig
 
 
 def _mean_std_curve(ax, x, y, label, color=None):
@@ -142,11 +147,7 @@ def time_coverage_figure(curves: dict[int, np.ndarray], title: str):
     fig, ax = plt.subplots(figsize=(5, 3.5))
     for g, c in sorted(curves.items()):
         _mean_std_curve(ax, np.linspace(0.0, 1.0, c.shape[1]), c, f"generation {g}")
-    ax.set_xlabel("fraction of the trajectory")
-    ax.set_ylabel("archive coverage (%)")
-    ax.set_title(title, fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    _label(ax, "fraction of the trajectory", "archive coverage (%)", title, 9)
     return fig
 
 
