@@ -1,7 +1,8 @@
 """The Signatures chapter at a glance, and what the online signature costs.
 
   python benchmarks/signatures.py overhead [--batches 200,4096]
-  python benchmarks/signatures.py experiment --budget 500000 --seeds 15
+  python benchmarks/signatures.py experiment --budget 500000 --seeds 15 [--algos ns,sign]
+  python benchmarks/signatures.py plot part1.json part2.json --out merged.json
 
 `overhead` times a CollectBall rollout (2000 steps) with and without the depth-5 signature of
 SIGN (62 terms) and TIME-SIGN (363) accumulated inside it, per batch size (median of repeats,
@@ -9,7 +10,10 @@ after compilation). `experiment` runs NS, NS_multi, SIGN, TIME-SIGN, SIGN_K2 and
 CollectBall with all seeds under `vmap` and writes, per algorithm, the final coverage, the
 coverage along the trajectory of the novelty archive at the chapter's generations (125, 250,
 500, 1000, 2500 and the last) and the balls collected against evaluations; then one figure with
-the time-coverage curves side by side. JSON and PNG in benchmarks/results/ (or --out).
+the time-coverage curves side by side. JSON and PNG in benchmarks/results/ (or --out); the JSON
+is rewritten after each algorithm, so a run cut short keeps the algorithms it finished. `plot`
+merges the algorithms of several such files (runs of the same budget and seeds, e.g. split over
+two device calls) into one JSON and figure.
 """
 from __future__ import annotations
 
@@ -29,6 +33,7 @@ import envs  # noqa: E402
 import qdjax  # noqa: E402
 from envs.base import PathSignature, evaluate  # noqa: E402
 from qdjax import analysis  # noqa: E402
+from qdjax.progressbar import ProgressBar  # noqa: E402
 from qdjax.run import Runner, device_name  # noqa: E402
 
 ALGOS = ("ns", "ns_multi", "sign", "time_sign", "sign_k2", "time_sign_k2")
@@ -61,7 +66,8 @@ def overhead(batches, repeats: int) -> dict:
     return {"rows": rows}
 
 
-def experiment(budget: int, seeds: int, algos) -> dict:
+def experiment(budget: int, seeds: int, algos, on_algo=None) -> dict:
+    """Each algorithm's results by name; `on_algo(results so far)` after each one."""
     env = envs.make_env("collectball")
     out = {}
     for name in algos:
@@ -69,7 +75,9 @@ def experiment(budget: int, seeds: int, algos) -> dict:
         algo = qdjax.make(name, env, budget)
         runner = Runner(algo, list(range(seeds)))
         state, history = runner.init()
-        state, history = runner.advance(state, history)
+        bar = ProgressBar(budget, f"{name}, {seeds} seeds")
+        state, history = runner.advance(state, history, bar)
+        bar.close()
         h = history.arrays
         archive = algo.archives(state)["archive"]
         curves = {}
@@ -90,45 +98,71 @@ def experiment(budget: int, seeds: int, algos) -> dict:
         }
         print(f"{name}: {out[name]['wall_s']:.0f} s, coverage {np.mean(out[name]['coverage']):.1f} %, "
               f"balls {out[name]['balls']['mean'][-1]:.2f}", flush=True)
+        if on_algo is not None:
+            on_algo(out)
     return out
 
 
+def merge(paths) -> dict:
+    """One result from several `experiment` files of the same budget and seeds."""
+    parts = [json.loads(Path(p).read_text()) for p in paths]
+    first = parts[0]
+    for p, part in zip(paths, parts):
+        if (part["budget"], part["seeds"]) != (first["budget"], first["seeds"]):
+            raise SystemExit(f"{p}: budget {part['budget']} and {part['seeds']} seeds differ from "
+                             f"{paths[0]}'s ({first['budget']}, {first['seeds']})")
+    merged = dict(first, algos={})
+    for part in parts:
+        merged["algos"].update(part["algos"])
+    merged["device"] = " / ".join(sorted({part["device"] for part in parts}))
+    return merged
+
+
 def plot(result: dict, path: Path) -> None:
+    """One panel per generation (the thesis's figure: every algorithm's archive coverage along
+    the trajectory, mean +- std over seeds), and the balls collected against evaluations."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     algos = list(result["algos"])
-    fig, axes = plt.subplots(1, len(algos) + 1, figsize=(3.3 * (len(algos) + 1), 3.2), squeeze=False, sharey=False)
-    for ax, name in zip(axes[0], algos):
-        for g, c in result["algos"][name]["time_coverage"].items():
+    gens = sorted({int(g) for name in algos for g in result["algos"][name]["time_coverage"]})
+    fig, axes = plt.subplots(1, len(gens) + 1, figsize=(3.3 * (len(gens) + 1), 3.2), squeeze=False)
+    colors = {name: f"C{i}" for i, name in enumerate(algos)}
+    for ax, g in zip(axes[0], gens):
+        for name in algos:
+            c = result["algos"][name]["time_coverage"].get(str(g))
+            if c is None:
+                continue
             m, s = np.asarray(c["mean"]), np.asarray(c["std"])
             t = np.linspace(0, 1, len(m))
-            line, = ax.plot(t, m, label=f"gen {g}")
-            ax.fill_between(t, m - s, m + s, alpha=0.15, color=line.get_color())
-        ax.set_title(name, fontsize=9)
+            ax.plot(t, m, label=name, color=colors[name])
+            ax.fill_between(t, m - s, m + s, alpha=0.15, color=colors[name])
+        ax.set_title(f"generation {g}", fontsize=9)
         ax.set_xlabel("fraction of the trajectory")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=6)
-    axes[0, 0].set_ylabel("archive coverage (%)")
+    axes[0, 0].set_ylabel("novelty archive coverage (%)")
+    axes[0, 0].legend(fontsize=6)
     ax = axes[0, -1]
     for name in algos:
         b = result["algos"][name]["balls"]
         m, s = np.asarray(b["mean"]), np.asarray(b["std"])
-        line, = ax.plot(b["evaluations"], m, label=name)
-        ax.fill_between(b["evaluations"], m - s, m + s, alpha=0.12, color=line.get_color())
+        ax.plot(b["evaluations"], m, label=name, color=colors[name])
+        ax.fill_between(b["evaluations"], m - s, m + s, alpha=0.12, color=colors[name])
     ax.set_title("max balls collected", fontsize=9)
     ax.set_xlabel("evaluations")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=6)
     fig.suptitle(f"CollectBall, {result['seeds']} seeds, budget {result['budget']} ({result['device']})", fontsize=9)
     fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("mode", choices=("overhead", "experiment"))
+    p.add_argument("mode", choices=("overhead", "experiment", "plot"))
+    p.add_argument("files", nargs="*", help="plot: the experiment JSON files to merge")
     p.add_argument("--batches", default="200,4096")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--budget", type=int, default=500_000)
@@ -142,9 +176,20 @@ def main(argv=None) -> int:
     result = {"device": device_name(), "jax": jax.__version__}
     if a.mode == "overhead":
         result.update(overhead([int(b) for b in a.batches.split(",")], a.repeats))
-    else:
-        result.update(budget=a.budget, seeds=a.seeds, algos=experiment(a.budget, a.seeds, a.algos.split(",")))
+    elif a.mode == "plot":
+        if not a.files:
+            p.error("plot needs the experiment JSON files to merge")
+        result = merge(a.files)
         plot(result, out.with_suffix(".png"))
+    else:
+        result.update(budget=a.budget, seeds=a.seeds, algos={})
+
+        def save(algos):
+            result["algos"] = algos
+            out.write_text(json.dumps(result, indent=1))
+            plot(result, out.with_suffix(".png"))
+
+        experiment(a.budget, a.seeds, a.algos.split(","), on_algo=save)
     out.write_text(json.dumps(result, indent=1))
     print(f"wrote {out}")
     return 0
