@@ -60,9 +60,10 @@ TAXONS = dataclasses.replace(ICRA, descriptor=TAXONS_SPACE, selection=ReplaceWor
 SERENE = dataclasses.replace(NS, exploitation=ElitistEmitters(), scheduler=Alternating(chunk_size=1000))
 
 # STAX: SERENE exploring in the STAX autoencoder's codes of 5 frames, NSGA-II on (novelty,
-# surprise); trained after exploration chunks 1, 3, 6, 10, ... for at most 100 epochs with an
-# 80/20 validation split and early stopping, on the archives, the population and the offspring.
-STAX_SPACE = Learned(autoencoder="stax", frames=5, schedule="growing", unit="chunk", epochs=100, validation=0.2,
+# surprise); trained after exploration chunks 1, 3, 6, 10, ... for at most 101 epochs (the code's
+# `while epoch <= max_training_epochs = 100` with the increment first, as TAXONS_STAX below) with
+# an 80/20 validation split and early stopping, on the archives, the population and the offspring.
+STAX_SPACE = Learned(autoencoder="stax", frames=5, schedule="growing", unit="chunk", epochs=101, validation=0.2,
                      data=("archive", "reward_archive", "population", "offspring"))
 STAX = dataclasses.replace(SERENE, descriptor=STAX_SPACE, selection=NSGA2(objectives=("novelty", "surprise")))
 # STAX-ALT alternates as TAXONS does, but without TAXONS' warm-up (the authors' code).
@@ -85,7 +86,7 @@ SINGLE = dataclasses.replace(STAX_SPACE, frames=1)
 # increment first) with a 20% validation split and early stopping, on archive + population +
 # offspring (no reward archive without emitters).
 TAXONS_STAX = dataclasses.replace(
-    NS, descriptor=dataclasses.replace(STAX_SPACE, frames=1, epochs=101, data=("archive", "population", "offspring")),
+    NS, descriptor=dataclasses.replace(STAX_SPACE, frames=1, data=("archive", "population", "offspring")),
     selection=Alternate(warmup=0), scheduler=Alternating(chunk_size=1000))
 
 

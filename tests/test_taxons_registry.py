@@ -116,6 +116,13 @@ def test_taxons_stax_composition_and_show(capsys):
         assert line in out, line
 
 
+def test_stax_family_trains_at_most_101_epochs():
+    """The STAX code's training loop (`while epoch <= max_training_epochs = 100`, the increment
+    first) runs up to 101 epochs, for every STAX variant that trains."""
+    for name in ("stax", "stax_single", "stax_alt_multi", "stax_alt_single", "stax_reset", "taxons_stax"):
+        assert algorithms.resolve(name).config.descriptor.epochs == 101, name
+
+
 def test_taxons_stax_tiny_run_trains_after_chunks_1_and_3():
     """Chunks of 60 evaluations with 10 agents and 20 offspring: the initial 10 count in chunk 1
     (the STAX code's budget_chunk -= pop_size), so the chunks end at 70, 130, 190, 250
