@@ -230,10 +230,21 @@ def accelerator_unroll(env: Env) -> int:
 
 def evaluate(env: Env, genomes, n_samples: int = 1, with_render: bool = False, unroll: int = 1,
              rounding: str = "ceil", indices: tuple[int, ...] | None = None,
-             signature: PathSignature | None = None) -> Rollout:
-    """Roll out a batch of genomes (B, genome_size) in one call; jit it or call it inside a jitted step."""
+             signature: PathSignature | None = None, fused: bool | None = None) -> Rollout:
+    """Roll out a batch of genomes (B, genome_size) in one call; jit it or call it inside a jitted step.
+
+    `fused` picks the fused Pallas rollout (`envs.kernels`): None (default) uses it on a GPU for
+    the default HardMaze without render states or signature, unless QDJAX_FUSED=0; False never;
+    True whenever the env is supported (interpreted, slowly, off a GPU). Either way the result
+    is the same Rollout, to float rounding."""
     chex.assert_rank(genomes, 2)  # checked while tracing: a wrong shape names itself, not a scan error
     chex.assert_axis_dimension(genomes, 1, env.controller.genome_size)
+    from envs import kernels  # imports envs.hardmaze, which imports this module
+
+    if kernels.use_fused(env, fused, with_render, signature):
+        if indices is None:
+            indices = sample_indices(env.episode_length, n_samples, rounding)
+        return kernels.hardmaze_rollout_pallas(env, genomes, indices, interpret=jax.default_backend() != "gpu")
     return jax.vmap(lambda g: rollout(env, g, n_samples, with_render, unroll, rounding, indices, signature))(genomes)
 
 

@@ -1,0 +1,327 @@
+"""Fused rollout kernels: HardMaze's whole episode in one Pallas call (issue #16).
+
+This module owns the fused HardMaze rollout and the rule that picks it. On a GPU the jnp
+rollout (`envs.base.rollout`, a scan over `env.step`) launches several small kernels per time
+step, so at small batches it is launch-bound; `hardmaze_rollout_pallas` instead runs every step
+of the episode (controller, lasers, bumpers, collision, movement, the K sampled positions) for a
+block of genomes inside one Pallas program written for the Triton backend: a grid over blocks
+of genomes, per-robot state as [block] vectors, a `fori_loop` over time steps, the weights
+loaded once before it, and the pixel world's tables (`envs.fastsim.PixelWorld`) read by integer
+index arrays from flat int32 refs. It follows fastsim's formulas (it calls `fastsim.drive`
+itself and mirrors `pixel_contacts` and `pixel_lasers` step for step, in float32), so it agrees
+with the jnp path to float rounding; the jnp rollout stays the reference and the CPU path. Only
+the default world model is fused: collision="pixel", lasers="pixel" and an `MLPController`
+("serene"); `evaluate` falls back to the jnp rollout for anything else (`use_fused`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import fastsim
+from envs.base import Rollout
+from envs.controllers import MLPController
+
+#: The environment variable that turns the automatic choice of the fused kernel off ("0").
+ENV_SWITCH = "QDJAX_FUSED"
+#: Width of a laser's check list inside the kernel: HardMaze's lists have 73 entries, and Triton
+#: tensors must have power-of-two sizes.
+_MIN_BLOCK, _MAX_BLOCK = 16, 128
+
+
+def _pow2(n: int) -> int:
+    """The smallest power of two >= n (and >= 1)."""
+    return 1 << max(0, int(n) - 1).bit_length()
+
+
+def supported(env) -> bool:
+    """Whether the fused kernel implements `env`: a HardMaze with the default pixel world model
+    (collision="pixel", lasers="pixel") and a `MLPController` (controller_kind="serene")."""
+    from envs.hardmaze import HardMaze  # envs.hardmaze imports envs.base, which imports this lazily
+
+    return (isinstance(env, HardMaze) and env.collision == "pixel" and env.lasers == "pixel"
+            and isinstance(env.controller, MLPController) and not env.can_terminate)
+
+
+def use_fused(env, fused: bool | None = None, with_render: bool = False, signature=None) -> bool:
+    """Whether `envs.base.evaluate` runs the fused kernel. `fused=None` (the default): yes on a
+    GPU backend for a supported env without render states or signature, unless the environment
+    variable QDJAX_FUSED is "0"; `fused=False`: never; `fused=True`: whenever the env is supported
+    and nothing else is asked for (off a GPU the kernel then runs in Pallas interpret mode, slow:
+    for tests)."""
+    if fused is False or with_render or signature is not None or not supported(env):
+        return False
+    if fused is True:
+        return True
+    return jax.default_backend() == "gpu" and os.environ.get(ENV_SWITCH, "1") != "0"
+
+
+def default_block(batch: int) -> int:
+    """Genomes per program: small blocks for small batches, so that a batch of 200 still spreads
+    over a dozen programs (streaming multiprocessors), and 128 from 16,384 genomes on."""
+    return int(min(_MAX_BLOCK, max(_MIN_BLOCK, _pow2(math.ceil(batch / 256)))))
+
+
+# --------------------------------------------------------------------------------------------
+# The pixel world's tables, flat int32 (Triton loads them by pointer + index; int8 and bool
+# loads are no cheaper there and complicate the lowering), each padded to a power-of-two length.
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Tables:
+    """`PixelWorld`'s collision and laser tables as flat int32 arrays (numpy), and the sizes
+    that index them.
+
+    obstacle  padded_obstacle (1 = obstacle), row-major with `width` columns.
+    disk_mask disk_mask, row-major with `size` columns.
+    index     laser_index, row-major with 2 * reach + 1 columns.
+    checks    per laser row its `n_checks` (power of two) checks, each packed as
+              flat offset * 256 + step (steps fit 8 bits, offsets are signed: `>> 8` recovers
+              them), padded with offset 0 and step _NO_HIT as PixelWorld pads its lists.
+    line      per row and step the line pixel packed as (dx + 128) * 256 + (dy + 128).
+    """
+
+    obstacle: np.ndarray
+    disk_mask: np.ndarray
+    index: np.ndarray
+    checks: np.ndarray
+    line: np.ndarray
+    n_checks: int
+    line_len: int
+
+    @staticmethod
+    @functools.lru_cache(maxsize=8)  # PixelWorld hashes by identity: one build per env
+    def of(world: fastsim.PixelWorld) -> Tables:
+        rows, n = world.laser_offsets.shape
+        n_checks = _pow2(n)
+        offsets = np.zeros((rows, n_checks), np.int64)
+        steps = np.full((rows, n_checks), fastsim._NO_HIT, np.int64)
+        offsets[:, :n] = world.laser_offsets
+        steps[:, :n] = world.laser_steps
+        if np.abs(world.laser_line).max(initial=0) >= 128:
+            raise ValueError("laser lines longer than 127 pixels do not fit the packed table")
+        pixel = world.laser_line.astype(np.int64)
+        line = (pixel[..., 0] + 128) * 256 + (pixel[..., 1] + 128)
+
+        def flat(a):
+            a = np.asarray(a, np.int64).reshape(-1)
+            if np.abs(a).max(initial=0) >= 2**31:
+                raise ValueError("a pixel table entry does not fit int32")
+            return np.pad(a, (0, _pow2(a.size) - a.size)).astype(np.int32)
+
+        return Tables(obstacle=flat(world.padded_obstacle), disk_mask=flat(world.disk_mask),
+                      index=flat(world.laser_index), checks=flat(offsets * 256 + steps), line=flat(line),
+                      n_checks=n_checks, line_len=int(world.laser_line.shape[1]))
+
+
+def _take(table, index, length: int):
+    """table[index] for a flat table (a Pallas ref or an array), index clipped to the table as
+    jnp's gathers clip it (and so that a Triton load never leaves the buffer)."""
+    return table[jnp.clip(index, 0, length - 1)]
+
+
+def contacts(world: fastsim.PixelWorld, disk_mask, x, y, theta):
+    """`fastsim.pixel_contacts` for vectors of poses: (collides, left, right), each shaped as x.
+    `disk_mask` is `Tables.disk_mask` (ref or array). The disk's offsets are unrolled as scalar
+    constants (29 for HardMaze), so every value stays a vector of the block's size."""
+    n = world.size
+    px, py = fastsim.to_pixel(world, x), fastsim.to_pixel(world, y)
+    inside = (px >= 0) & (px < n) & (py >= 0) & (py < n)
+    mask = _take(disk_mask, jnp.clip(py, 0, n - 1) * n + jnp.clip(px, 0, n - 1), n * n)
+    mask = jnp.where(inside, mask, 0)
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    left = right = jnp.zeros(jnp.shape(x), bool)
+    for k, (i, j) in enumerate(np.asarray(world.disk_offsets).tolist()):
+        di = np.float32(1.0 if (i == 0 and j == 0) else i)  # atan2(0, 0) = 0: direction (1, 0)
+        dj = np.float32(j)
+        bit = ((mask >> k) & 1) != 0
+        sin_a = dj * c - di * s
+        cos_a = di * c + dj * s
+        right = right | (bit & (sin_a > 0) & (cos_a > 0))
+        left = left | (bit & (sin_a < 0) & (cos_a > 0))
+    return mask != 0, left, right
+
+
+def lasers(robot: fastsim.Robot, world: fastsim.PixelWorld, tables: Tables, refs, x, y, theta):
+    """`fastsim.pixel_lasers` for vectors of poses (x, y, theta of shape (N,)): one reading (N,)
+    per laser. `refs` maps "obstacle", "index", "checks", "line" to the tables (refs or arrays);
+    each laser is one (N, n_checks) tile of checks, reduced over its last axis."""
+    r, pad = world.laser_reach, world.laser_pad
+    width = world.size + 2 * pad
+    rng = jnp.float32(robot.laser_range)
+    x1, y1 = fastsim.to_pixel(world, x), fastsim.to_pixel(world, y)
+    lanes = jnp.shape(x)[0]
+    column = jax.lax.broadcasted_iota(jnp.int32, (lanes, tables.n_checks), 1)
+    readings = []
+    for angle in np.radians(np.asarray(robot.laser_angles_deg, np.float64)).astype(np.float32).tolist():
+        a = theta + np.float32(angle)
+        dx = fastsim.to_pixel(world, jnp.cos(a) * rng + x) - x1
+        dy = fastsim.to_pixel(world, jnp.sin(a) * rng + y) - y1
+        valid = (jnp.abs(dx) <= r) & (jnp.abs(dy) <= r)
+        cell = jnp.clip(dy + r, 0, 2 * r) * (2 * r + 1) + jnp.clip(dx + r, 0, 2 * r)
+        row = jnp.where(valid, _take(refs["index"], cell, tables.index.size), 0)
+        packed = _take(refs["checks"], row[:, None] * tables.n_checks + column, tables.checks.size)
+        offset, step = packed >> 8, packed & 255
+        flat = ((y1 + pad) * width + (x1 + pad))[:, None] + offset
+        blocked = _take(refs["obstacle"], flat, tables.obstacle.size) != 0
+        step = jnp.min(jnp.where(blocked, step, fastsim._NO_HIT), axis=-1)
+        hit = step < fastsim._NO_HIT
+        pixel = _take(refs["line"], row * tables.line_len + jnp.where(hit, step, 0), tables.line.size)
+        ex = x - (x1 + ((pixel >> 8) - 128)).astype(jnp.float32) / jnp.float32(world.scale)
+        ey = y - (y1 + ((pixel & 255) - 128)).astype(jnp.float32) / jnp.float32(world.scale)
+        readings.append(jnp.where(hit, jnp.clip(jnp.sqrt(ex * ex + ey * ey), 0.0, rng), rng))
+    return readings
+
+
+def mlp(controller: MLPController, weights, obs):
+    """`MLPController.__call__` on lists of vectors: `weights` the genome as a list of (N,)
+    vectors (gene-major), `obs` a list of (N,) inputs; the same sums in the same order."""
+    x, g = list(obs), 0
+    for a, b in zip(controller.layer_sizes[:-1], controller.layer_sizes[1:]):
+        bias = weights[g + a * b]
+        out = []
+        for j in range(b):
+            acc = bias + x[0] * weights[g + j]
+            for i in range(1, a):
+                acc = acc + x[i] * weights[g + i * b + j]
+            out.append(jnp.tanh(0.5 * acc))  # controllers.squash
+        x, g = out, g + a * b + 1
+    return x
+
+
+# --------------------------------------------------------------------------------------------
+# The kernel.
+
+
+def _rollout_kernel(genome_ref, slot_ref, obstacle_ref, mask_ref, index_ref, checks_ref, line_ref,
+                    x_out, y_out, points_out, *, env, tables: Tables, block: int, batch_pad: int):
+    """One program: the whole episode of `block` genomes. genome_ref (genes_pad, block) is this
+    block's genomes gene-major; slot_ref (T_pad,) the sample slot of each step (the trash slot K
+    where nothing is sampled); the rest are the whole flat tables. Writes the final x, y
+    (block,) and, at each step, x and y into points_out[(slot * 2 + c) * batch_pad + genome]."""
+    from jax.experimental import pallas as pl
+
+    robot, world, controller = env.robot, env.pixels, env.controller
+    refs = {"obstacle": obstacle_ref, "index": index_ref, "checks": checks_ref, "line": line_ref}
+    weights = [genome_ref[k, :] for k in range(controller.genome_size)]  # once, before the loop
+    lane = pl.program_id(0) * block + jax.lax.broadcasted_iota(jnp.int32, (block,), 0)
+    with jax.ensure_compile_time_eval():  # constants: the start pose and its lasers, from the env itself
+        start = jax.tree.map(np.asarray, env.reset())
+    full = lambda v: jnp.full((block,), float(v), jnp.float32)
+    init = (full(start.pose.x), full(start.pose.y), full(start.pose.theta),
+            *(full(v) for v in np.asarray(start.lasers)), *(full(v) for v in np.asarray(start.bumpers)))
+    n_lasers = len(robot.laser_angles_deg)
+
+    def step(t, carry):
+        x, y, theta = carry[:3]
+        action = mlp(controller, weights, carry[3:])
+        new = fastsim.drive(robot, fastsim.Pose(x, y, theta), action[0], action[1])  # fastsim.move
+        hit, left, right = contacts(world, mask_ref, new.x, new.y, new.theta)
+        x, y, theta = jnp.where(hit, x, new.x), jnp.where(hit, y, new.y), new.theta
+        readings = lasers(robot, world, tables, refs, x, y, theta)
+        slot = slot_ref[t]
+        points_out[(slot * 2) * batch_pad + lane] = x
+        points_out[(slot * 2 + 1) * batch_pad + lane] = y
+        return (x, y, theta, *readings[:n_lasers], left.astype(jnp.float32), right.astype(jnp.float32))
+
+    x, y, *_ = jax.lax.fori_loop(0, int(env.episode_length), step, init)
+    x_out[...] = x
+    y_out[...] = y
+
+
+def hardmaze_rollout_pallas(env, genomes, indices: tuple[int, ...], interpret: bool = False,
+                            block: int | None = None, num_warps: int | None = None, debug: bool = False) -> Rollout:
+    """The fused rollout of a batch of genomes (B, genome_size) on a supported HardMaze
+    (`supported`): the Rollout `envs.base.evaluate(env, genomes, indices=indices)` returns
+    (render_states (B, K, 0), signature None), from one Pallas call. `block` genomes per
+    program (a power of two; default `default_block(B)`); `interpret` runs Pallas' interpreter
+    (any backend, slow); `num_warps` is passed to Triton; `debug` prints the kernel's jaxpr and
+    Triton module while lowering."""
+    from jax.experimental import pallas as pl
+
+    if not supported(env):
+        raise ValueError(f"the fused rollout supports HardMaze(collision='pixel', lasers='pixel', "
+                         f"controller_kind='serene') only, not {env!r}")
+    genomes = jnp.asarray(genomes, jnp.float32)
+    size = env.controller.genome_size
+    if genomes.ndim != 2 or genomes.shape[1] != size:
+        raise ValueError(f"genomes of shape {genomes.shape}: expected (B, {size})")
+    steps_total = int(env.episode_length)
+    indices = tuple(int(i) for i in indices)
+    if not indices or min(indices) < 0 or max(indices) >= steps_total:
+        raise ValueError(f"sample indices {indices}: need at least one, each in [0, {steps_total - 1}]")
+    batch = genomes.shape[0]
+    block = default_block(batch) if block is None else int(block)
+    if block < 1 or block & (block - 1):
+        raise ValueError(f"block={block}: must be a power of two")
+    n_blocks = max(1, math.ceil(batch / block))
+    batch_pad = n_blocks * block
+    genes_pad = _pow2(size)
+    # gene-major, so that a program's load of one gene is one contiguous [block] vector
+    g = jnp.zeros((genes_pad, batch_pad), jnp.float32).at[:size, :batch].set(genomes.T)
+    # A slot per distinct sample step; every other step writes into the trash slot K.
+    unique, inverse = np.unique(np.asarray(indices), return_inverse=True)
+    n_slots = len(unique)
+    slots = np.full(_pow2(steps_total), n_slots, np.int32)
+    slots[unique] = np.arange(n_slots, dtype=np.int32)
+    points_size = _pow2((n_slots + 1) * 2 * batch_pad)
+
+    tables = Tables.of(env.pixels)
+    table_arrays = [slots, tables.obstacle, tables.disk_mask, tables.index, tables.checks, tables.line]
+    whole = lambda a: pl.BlockSpec(a.shape, lambda i: (0,))
+    kernel = lambda *refs: _rollout_kernel(*refs, env=env, tables=tables, block=block, batch_pad=batch_pad)
+    params = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plgpu
+
+        # Triton's parameters also pick the Triton backend: without them jax >= 0.10 lowers a
+        # GPU pallas_call to Mosaic GPU (jax_pallas_use_mosaic_gpu defaults to True).
+        warps = {} if num_warps is None else {"num_warps": int(num_warps)}
+        params["compiler_params"] = plgpu.CompilerParams(**warps)
+    x, y, points = pl.pallas_call(
+        kernel,
+        grid=(n_blocks,),
+        in_specs=[pl.BlockSpec((genes_pad, block), lambda i: (0, i))] + [whole(a) for a in table_arrays],
+        out_specs=[pl.BlockSpec((block,), lambda i: (i,)), pl.BlockSpec((block,), lambda i: (i,)),
+                   pl.BlockSpec((points_size,), lambda i: (0,))],
+        out_shape=[jax.ShapeDtypeStruct((batch_pad,), jnp.float32), jax.ShapeDtypeStruct((batch_pad,), jnp.float32),
+                   jax.ShapeDtypeStruct((points_size,), jnp.float32)],
+        interpret=interpret,
+        debug=debug,
+        name="hardmaze_rollout",
+        **params,
+    )(g, *(jnp.asarray(a) for a in table_arrays))
+
+    x, y = x[:batch], y[:batch]
+    sampled = points[: n_slots * 2 * batch_pad].reshape(n_slots, 2, batch_pad)[:, :, :batch]
+    sampled = jnp.transpose(sampled, (2, 0, 1))[:, jnp.asarray(inverse.reshape(-1))]  # (B, K, 2)
+    # Outcomes through the env's own functions, on states that carry only the position.
+    state = lambda px, py: _position_state(env, px, py)
+    final = jax.vmap(state)(x, y)
+    reward, area = jax.vmap(env.reward)(final)
+    points_desc = jax.vmap(jax.vmap(lambda p: env.descriptor(state(p[0], p[1]))))(sampled)
+    return Rollout(
+        descriptor=jax.vmap(env.descriptor)(final),
+        reward=reward,
+        area=area,
+        points=points_desc,
+        render_states=jnp.zeros((batch, len(indices), 0), jnp.float32),
+        steps=jnp.full((batch,), steps_total, jnp.int32),
+        signature=None,
+    )
+
+
+def _position_state(env, x, y):
+    """A HardMaze state with this position (heading and senses zero): what env.descriptor and
+    env.reward read."""
+    from envs.hardmaze import MazeState
+
+    zero = jnp.zeros((), jnp.float32)
+    return MazeState(fastsim.Pose(x, y, zero), jnp.zeros(len(env.robot.laser_angles_deg), jnp.float32),
+                     jnp.zeros(2, jnp.float32))
