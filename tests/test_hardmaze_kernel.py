@@ -121,6 +121,16 @@ def test_the_comparison_sees_a_laser_error(monkeypatch):
         _assert_same(ref, out)
 
 
+def test_fused_rollout_under_vmap():
+    """Under vmap (seeds of a search run vmapped) the kernel's grid gains an axis: each instance
+    keeps its own genomes and samples."""
+    env = make_env("hardmaze", episode_length=20)
+    genomes = jnp.stack([_genomes(3, 4), _genomes(4, 4)])
+    ref = jax.jit(jax.vmap(lambda g: evaluate(env, g, indices=(9, 19), fused=False)))(genomes)
+    out = jax.jit(jax.vmap(lambda g: kernels.hardmaze_rollout_pallas(env, g, (9, 19), interpret=True)))(genomes)
+    _assert_same(ref, out)
+
+
 def test_evaluate_runs_the_kernel_when_asked():
     """evaluate(..., fused=True) goes through the kernel (interpreted here) with its samples
     from n_samples and rounding."""
