@@ -30,8 +30,7 @@ from envs.controllers import MLPController
 
 #: The environment variable that turns the automatic choice of the fused kernel off ("0").
 ENV_SWITCH = "QDJAX_FUSED"
-#: Width of a laser's check list inside the kernel: HardMaze's lists have 73 entries, and Triton
-#: tensors must have power-of-two sizes.
+#: The range of `default_block` (genomes per program; Triton tensors have power-of-two sizes).
 _MIN_BLOCK, _MAX_BLOCK = 16, 128
 
 
@@ -45,8 +44,11 @@ def supported(env) -> bool:
     (collision="pixel", lasers="pixel") and a `MLPController` (controller_kind="serene")."""
     from envs.hardmaze import HardMaze  # envs.hardmaze imports envs.base, which imports this lazily
 
-    return (isinstance(env, HardMaze) and env.collision == "pixel" and env.lasers == "pixel"
-            and isinstance(env.controller, MLPController) and not env.can_terminate)
+    if not (isinstance(env, HardMaze) and env.collision == "pixel" and env.lasers == "pixel"
+            and isinstance(env.controller, MLPController) and not env.can_terminate):
+        return False
+    sizes = env.controller.layer_sizes  # the kernel feeds lasers then bumpers, drives two wheels
+    return sizes[0] == len(env.robot.laser_angles_deg) + 2 and sizes[-1] == 2
 
 
 def use_fused(env, fused: bool | None = None, with_render: bool = False, signature=None) -> bool:
