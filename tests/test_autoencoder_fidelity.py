@@ -37,20 +37,27 @@ STAX_LAYERS = [
 TYPES = {ae_lib.Conv: "conv", ae_lib.Deconv: "deconv", ae_lib.Linear: "linear", nn.BatchNorm: "bn"}
 
 
-def calls(kind: str, x):
-    """Every leaf layer's call in evaluation mode, in order: (type, module, input, output)."""
+def calls(kind: str, x, shapes_only: bool = False):
+    """Every leaf layer's call in evaluation mode, in order: (type, module, input, output), from
+    one jitted forward pass (op by op, every layer would compile on its own: ~20 s per
+    autoencoder on 2 cores). `shapes_only`: traced, not run (ShapeDtypeStructs)."""
     s = ae_lib.init_ae(kind, jax.random.key(0))
-    out = []
+    layers = []
 
     def record(next_fun, args, kwargs, context):
         y = next_fun(*args, **kwargs)
         if context.method_name == "__call__" and type(context.module) in TYPES:
-            out.append((TYPES[type(context.module)], context.module, args[0], y))
+            layers.append((TYPES[type(context.module)], context.module, args[0], y))
         return y
 
-    with nn.intercept_methods(record):
-        z, rec = ae_lib.make_module(kind).apply({"params": s.params, "batch_stats": s.batch_stats}, x, False)
-    return s, out, z, rec
+    def apply(x):
+        layers.clear()
+        with nn.intercept_methods(record):
+            z, rec = ae_lib.make_module(kind).apply({"params": s.params, "batch_stats": s.batch_stats}, x, False)
+        return z, rec, [(a, y) for _, _, a, y in layers]
+
+    z, rec, values = jax.eval_shape(apply, x) if shapes_only else jax.jit(apply)(x)
+    return s, [(t, m, a, y) for (t, m, _, _), (a, y) in zip(layers, values)], z, rec
 
 
 @pytest.fixture(scope="module")
@@ -95,9 +102,9 @@ def test_icra_taxons_layers_parameters_and_order(frames):
 
 
 def test_taxons_text_and_stax_keep_their_layers(frames):
-    _, seq, _, _ = calls("stax", frames)
+    _, seq, _, _ = calls("stax", frames, shapes_only=True)
     assert [(t, a.shape[-1], y.shape[-1]) for t, _, a, y in seq] == STAX_LAYERS
-    _, seq, _, _ = calls("taxons_text", frames)
+    _, seq, _, _ = calls("taxons_text", frames, shapes_only=True)
     kinds = [t for t, *_ in seq]
     assert kinds == ["conv", "bn"] * 4 + ["linear"] * 5 + ["deconv", "bn"] * 3 + ["deconv"]
     assert all("bias" in p for n, p in ae_lib.init_ae("stax", jax.random.key(0)).params.items())
