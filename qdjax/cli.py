@@ -1,5 +1,7 @@
-"""Command line: `qdjax list`, `qdjax show ALGO` and
-`qdjax run ALGO ENV --budget N --seeds S --out DIR [--set KEY=VALUE ...]`.
+"""Command line: `qdjax list`, `qdjax show ALGO`,
+`qdjax run ALGO ENV --budget N --seeds S --out DIR [--set KEY=VALUE ...]` and
+`qdjax experiment SPEC --out DIR` (algorithms x environments, on one process or many: see
+`qdjax.spec` and `qdjax.experiment`).
 
 `--set` reaches every setting of an algorithm's parts (`--set selection.warmup=10`), swaps a
 part for another kind (`--set scheduler=ucb`), or sets the environment's parameters with an
@@ -21,7 +23,8 @@ class _Parser(argparse.ArgumentParser):
     """argparse, with its errors as one `qdjax: error: ...` line (exit code 2)."""
 
     def error(self, message: str):
-        self.exit(2, f"qdjax: error: {message} (see qdjax {'run ' if self.prog.endswith('run') else ''}--help)\n")
+        command = self.prog.split()[1:]  # `qdjax run` -> ['run']
+        self.exit(2, f"qdjax: error: {message} (see qdjax {command[0] + ' ' if command else ''}--help)\n")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -41,6 +44,43 @@ def _parser() -> argparse.ArgumentParser:
                    help="override a setting of the algorithm, or of the environment with env.KEY")
     r.add_argument("--overwrite", action="store_true", help="replace the results in a non-empty --out")
     r.add_argument("--resume", action="store_true", help="continue from --out's checkpoint")
+    _run_options(r)
+    x = sub.add_parser(
+        "experiment", help="run algorithms x environments (cells), on one process or many hosts",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Run every algorithm of SPEC on every environment, each cell an ordinary run folder "
+                    "OUT/<algo>__<env>[__tag]/ (as `qdjax run` writes it), then write OUT/report.json, report.md "
+                    "and report.png.\n\n" + spec_format() + "\n\n"
+                    "Several processes (jax.distributed: --coordinator/--num-processes/--process-id, --distributed, "
+                    "or an srun / mpirun launch of several tasks, detected): cell i runs on process i %% N with "
+                    "the seeds sharded over that process's local devices; each process writes only its cells' "
+                    "folders, and process 0 writes the report once every cell is done (see README, Many hosts).")
+    x.add_argument("spec", help="the spec file (TOML, or JSON for a .json file)")
+    x.add_argument("--out", required=True, help="experiment folder: one run folder per cell, and the report")
+    x.add_argument("--overwrite", action="store_true", help="replace the cells' results in non-empty folders")
+    x.add_argument("--resume", action="store_true", help="continue each cell from its checkpoint (finished cells "
+                                                         "are kept); any process and device count")
+    x.add_argument("--distributed", action="store_true",
+                   help="initialize jax.distributed from the cluster's environment (SLURM, Open MPI); automatic "
+                        "when srun or mpirun started several tasks")
+    x.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="process 0's address, with --num-processes and --process-id (explicit launch)")
+    x.add_argument("--num-processes", type=int, default=None, metavar="N", help="number of processes")
+    x.add_argument("--process-id", type=int, default=None, metavar="I", help="this process's rank, 0 .. N-1")
+    x.add_argument("--wait", type=float, default=None, metavar="SECONDS",
+                   help="longest wait for the other processes' cells (default a week)")
+    _run_options(x)
+    return p
+
+
+def spec_format() -> str:
+    from qdjax.spec import FORMAT
+
+    return FORMAT
+
+
+def _run_options(r: argparse.ArgumentParser) -> None:
+    """The options `run` and `experiment` share (an experiment passes them to every cell)."""
     r.add_argument("--devices", type=int, default=None, metavar="N",
                    help="spread the seeds over the first N local devices (default: all of them); the results "
                         "are the same for any N")
@@ -52,7 +92,6 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--compile-cache", default=None, metavar="DIR",
                    help="keep compiled programs in DIR (JAX's persistent cache): a rerun or --resume of the same "
                         "run loads them instead of compiling again (a learned-space run compiles for minutes)")
-    return p
 
 
 def _list() -> None:
@@ -92,6 +131,40 @@ def split_settings(algo: str, env_name: str, items: list[str]):
     return algo_items, env_params
 
 
+def _experiment(args) -> int:
+    """`qdjax experiment`: the spec and the launch are checked in plain Python, then
+    jax.distributed starts (it must precede JAX's backend), then every cell is checked."""
+    from qdjax import experiment, spec
+    from qdjax.run import use_compile_cache
+
+    plan = spec.load(args.spec)
+    if args.chunk is not None and args.chunk < 1:
+        raise ValueError(f"--chunk={args.chunk} is invalid: must be >= 1")
+    if args.overwrite and args.resume:
+        raise ValueError("--overwrite and --resume exclude each other: replace the cells, or continue them")
+    if args.wait is not None and not args.wait > 0:
+        raise ValueError(f"--wait={args.wait} is invalid: must be > 0 seconds")
+    experiment.initialize(args.distributed, args.coordinator, args.num_processes, args.process_id)
+    if args.compile_cache:
+        use_compile_cache(args.compile_cache)
+    try:
+        report = experiment.run_experiment(
+            plan, args.out, overwrite=args.overwrite, resume=args.resume, devices=args.devices,
+            progress=not args.no_progress, plots=not args.no_plots, chunk_steps=args.chunk,
+            checkpoint_seconds=args.checkpoint_every, wait_seconds=args.wait or experiment.DEFAULT_WAIT)
+    except experiment.ExperimentError as e:
+        print(f"qdjax: error: {e}", file=sys.stderr)
+        return 1
+    if report is None:
+        print(f"qdjax: this process's cells are done; process 0 writes the report in {args.out}/")
+        return 0
+    for r in report["cells"]:
+        print(f"{r['cell']}: coverage {r['coverage']['mean']:.2f} ± {r['coverage']['std']:.2f} % "
+              f"({len(r['seeds'])} seeds, {r['wall_seconds']:.1f} s, process {r['process_index']})")
+    print(f"report in {args.out}/ ({', '.join(report['files'])})")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "list":
@@ -106,6 +179,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "show":
             _show(args.algo)
             return 0
+        if args.command == "experiment":
+            return _experiment(args)
         algorithms.resolve(args.algo)
         settings, env_params = split_settings(args.algo, args.env, args.settings)
         if args.seeds < 1:
@@ -128,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"qdjax: error: {e}", file=sys.stderr)
         return 2
     except Stopped as e:
-        print(f"qdjax: {e}; checkpoint saved in {args.out}/checkpoint.npz: continue with the same command and "
+        where = f"{args.out}/<cell>/" if args.command == "experiment" else f"{args.out}/"
+        print(f"qdjax: {e}; checkpoint saved in {where}checkpoint.npz: continue with the same command and "
               "--resume", file=sys.stderr)
         return e.exit_code
     except OSError as e:  # a full disk, a folder removed under the run

@@ -194,3 +194,23 @@ def write_run_plots(out: Path, env, config: dict, history, archives: dict[str, l
     plt.close(fig)
     written.append("coverage.png")
     return written
+
+
+def experiment_figure(panels: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]], title: str):
+    """Coverage against evaluations, one panel per environment and a mean +- std band per cell:
+    panels {env: {cell: (evaluations (T,), coverage (seeds, T))}}."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6), squeeze=False)
+    for ax, (env, cells) in zip(axes[0], panels.items()):
+        for cell, (x, y) in cells.items():
+            _mean_std_curve(ax, x, y, cell)
+        _label(ax, "evaluations", "coverage (%)", env, 10)
+    fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def save_experiment_figure(path: Path, panels: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]], title: str) -> None:
+    plt = _pyplot()
+    fig = experiment_figure(panels, title)
+    _save(fig, path)
+    plt.close(fig)

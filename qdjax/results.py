@@ -156,6 +156,9 @@ def write_results(out: Path, env, algo, config, state, history: History, wall: f
         "device": device_name(devices[0]),
         "devices": [str(d) for d in devices],
         "n_devices": len(devices),
+        # Which process of a multi-process `qdjax experiment` ran it (0 of 1 for `qdjax run`).
+        "process_index": jax.process_index(),
+        "process_count": jax.process_count(),
         "files": files + ["summary.json"],
     }
     qio.write_json(out / "summary.json", summary)

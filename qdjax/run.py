@@ -17,6 +17,7 @@ of config.json (it does not change the results, only where they are computed).
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -103,7 +104,7 @@ def state_bytes(algo, n_seeds: int) -> int:
 
 def available_memory() -> tuple[int, str]:
     """(bytes the run may use, what limits it): the accelerator's memory, or the host's."""
-    device = jax.devices()[0]
+    device = jax.local_devices()[0]  # (with several processes, jax.devices()[0] may be another host's)
     if device.platform != "cpu":
         stats = device.memory_stats() or {}
         if "bytes_limit" in stats:
@@ -130,6 +131,73 @@ def check_memory(algo, n_seeds: int, n_devices: int = 1) -> None:
                          "lower --budget or --seeds")
 
 
+@dataclasses.dataclass
+class Plan:
+    """A run checked by `plan_run`: what `execute` needs, nothing written yet. `resumed` is the
+    loaded checkpoint (state, history arrays, wall seconds) for --resume; `finished` the summary
+    of a run that is already finished (then there is nothing to execute)."""
+
+    out: Path
+    env: Any
+    algo: Any
+    config: dict[str, Any]
+    runner: Runner
+    overwrite: bool
+    resume: bool
+    resumed: tuple | None = None
+    finished: dict[str, Any] | None = None
+
+
+def plan_run(
+    algo_name: str,
+    env_name: str,
+    budget: int,
+    seeds: Sequence[int],
+    out: str | Path,
+    settings: dict[str, Any] | None = None,
+    env_params: dict[str, Any] | None = None,
+    overwrite: bool = False,
+    resume: bool = False,
+    chunk_steps: int | None = None,
+    checkpoint_seconds: float = 60.0,
+    from_text: bool = False,
+    devices: int | Sequence[jax.Device] | None = None,
+) -> Plan:
+    """Every check of `run_to_dir` (see the module docstring), with nothing written or compiled:
+    raises a one-line ValueError for bad input. `qdjax experiment` plans all its cells first."""
+    env_params = algorithms.env_params(algo_name, env_name, env_params)  # the entry's env defaults, then the user's
+    env = envs.make_env(env_name, **env_params)
+    algo = algorithms.build(algo_name, env, budget, settings, from_text=from_text)
+    seeds = check_seeds(seeds)
+    chosen = select_devices(devices)
+    if chunk_steps is not None:
+        config_lib.check_int("--chunk", chunk_steps, 1)
+    config_lib.check_number("--checkpoint-every", checkpoint_seconds, 0.0)
+    out = Path(out)
+    config = {
+        "algo": algo.name,
+        "env": env_name,
+        "env_params": dict(env_params or {}),
+        "budget": int(budget),
+        "seeds": seeds,
+        "settings": config_lib.to_dict(algo.config),
+    }
+    check_memory(algo, len(seeds), min(len(chosen), len(seeds)))
+    check_out_dir(out, overwrite, resume)
+    plan = Plan(out, env, algo, config, Runner(algo, seeds, chunk_steps, chosen), overwrite, resume)
+    if resume:
+        previous = out / "config.json"
+        if previous.exists() and json.loads(previous.read_text()) != json.loads(json.dumps(config, default=qio.jsonable)):
+            raise ValueError(f"--resume: {previous} describes another run; use a new --out, or --overwrite")
+        if (out / "summary.json").exists() and previous.exists():
+            plan.finished = {**json.loads((out / "summary.json").read_text()), "already_finished": True}
+            return plan
+        if not (out / CHECKPOINT).exists():
+            raise ValueError(f"--resume: nothing to resume in {out} (no {CHECKPOINT}); run without --resume")
+        plan.resumed = checkpoint.load(out / CHECKPOINT, plan.runner.state_shapes(), config, qdjax.__version__)
+    return plan
+
+
 def run_to_dir(
     algo_name: str,
     env_name: str,
@@ -151,57 +219,35 @@ def run_to_dir(
     `settings` are dotted ({'generation.population': 20}), as text when `from_text`. `devices`:
     a number of local devices, the devices themselves, or None for all local devices. Raises
     ValueError for bad input (nothing on disk changed) and `Stopped` after a signal."""
-    env_params = algorithms.env_params(algo_name, env_name, env_params)  # the entry's env defaults, then the user's
-    env = envs.make_env(env_name, **env_params)
-    algo = algorithms.build(algo_name, env, budget, settings, from_text=from_text)
-    seeds = check_seeds(seeds)
-    chosen = select_devices(devices)
-    if chunk_steps is not None:
-        config_lib.check_int("--chunk", chunk_steps, 1)
-    config_lib.check_number("--checkpoint-every", checkpoint_seconds, 0.0)
-    out = Path(out)
-    config = {
-        "algo": algo.name,
-        "env": env_name,
-        "env_params": dict(env_params or {}),
-        "budget": int(budget),
-        "seeds": seeds,
-        "settings": config_lib.to_dict(algo.config),
-    }
-    check_memory(algo, len(seeds), min(len(chosen), len(seeds)))
-    check_out_dir(out, overwrite, resume)
-    runner = Runner(algo, seeds, chunk_steps, chosen)
-    resumed = None
-    if resume:
-        previous = out / "config.json"
-        if previous.exists() and json.loads(previous.read_text()) != json.loads(json.dumps(config, default=qio.jsonable)):
-            raise ValueError(f"--resume: {previous} describes another run; use a new --out, or --overwrite")
-        if (out / "summary.json").exists() and previous.exists():
-            summary = json.loads((out / "summary.json").read_text())
-            summary["already_finished"] = True
-            return summary
-        if not (out / CHECKPOINT).exists():
-            raise ValueError(f"--resume: nothing to resume in {out} (no {CHECKPOINT}); run without --resume")
-        template = runner.state_shapes()
-        resumed = checkpoint.load(out / CHECKPOINT, template, config, qdjax.__version__)
-    if overwrite and not resume and out.exists():
+    plan = plan_run(algo_name, env_name, budget, seeds, out, settings, env_params, overwrite, resume, chunk_steps,
+                    checkpoint_seconds, from_text, devices)
+    return execute(plan, progress, checkpoint_seconds, plots)
+
+
+def execute(plan: Plan, progress: bool = True, checkpoint_seconds: float = 60.0, plots: bool = True) -> dict[str, Any]:
+    """Run a checked `Plan` and write its folder (config.json first, summary.json last); returns
+    the summary (a finished run's, marked `already_finished`, without running anything)."""
+    if plan.finished is not None:
+        return plan.finished
+    out, env, algo, config, runner, budget = plan.out, plan.env, plan.algo, plan.config, plan.runner, plan.algo.budget
+    if plan.overwrite and not plan.resume and out.exists():
         clear_old_run(out)
     out.mkdir(parents=True, exist_ok=True)
     qio.write_json(out / "config.json", config)
 
     start = time.perf_counter()
-    label = f"{algo.name} {env_name} x{len(seeds)} seeds"
+    label = f"{algo.name} {config['env']} x{len(runner.seeds)} seeds"
     with Interrupts(f"interrupted while compiling: nothing was run; start again with --overwrite --out {out}") as stop:
-        report = CompileReport(f"compiling {algo.name} for {env_name}", enabled=progress)
+        report = CompileReport(f"compiling {algo.name} for {config['env']}", enabled=progress)
         stop.compiling = True
         runner.compile(report)
         stop.compiling = False
         report.done(runner.compile_seconds)
-        if resumed is None:
+        if plan.resumed is None:
             state, history = runner.init()
             elapsed_before = 0.0
         else:
-            state, arrays, elapsed_before = resumed
+            state, arrays, elapsed_before = plan.resumed
             state, history = runner.place(state), History(arrays)
             done = int(history.final("evaluations").min())
             if progress:
