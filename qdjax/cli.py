@@ -48,13 +48,13 @@ def _parser() -> argparse.ArgumentParser:
     x = sub.add_parser(
         "experiment", help="run algorithms x environments (cells), on one process or many hosts",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Run every algorithm of SPEC on every environment, each cell an ordinary run folder "
-                    "OUT/<algo>__<env>[__tag]/ (as `qdjax run` writes it), then write OUT/report.json, report.md "
-                    "and report.png.\n\n" + spec_format() + "\n\n"
-                    "Several processes (jax.distributed: --coordinator/--num-processes/--process-id, --distributed, "
-                    "or an srun / mpirun launch of several tasks, detected): cell i runs on process i %% N with "
-                    "the seeds sharded over that process's local devices; each process writes only its cells' "
-                    "folders, and process 0 writes the report once every cell is done (see README, Many hosts).")
+        description="Run every algorithm of SPEC on every environment: each cell is an ordinary run folder\n"
+                    "OUT/<algo>__<env>[__tag]/, written as `qdjax run` writes it; then OUT/report.json, report.md,\n"
+                    "report.png.\n\n" + spec_format() + "\n\n"
+                    "Several processes (jax.distributed: --coordinator, --num-processes and --process-id; or\n"
+                    "--distributed; or detected, when srun / mpirun started several tasks): cell i runs on process\n"
+                    "i % N, with the seeds sharded over that process's local devices; each process writes only its\n"
+                    "cells' folders, and process 0 writes the report once every cell is done (README: Many hosts).")
     x.add_argument("spec", help="the spec file (TOML, or JSON for a .json file)")
     x.add_argument("--out", required=True, help="experiment folder: one run folder per cell, and the report")
     x.add_argument("--overwrite", action="store_true", help="replace the cells' results in non-empty folders")

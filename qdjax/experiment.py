@@ -205,7 +205,9 @@ def run_experiment(spec: Spec, out: str | Path, *, overwrite: bool = False, resu
         raise failure
     if pid != 0:
         return None
-    missing = unfinished(out, list(spec.cells), VISIBLE_SECONDS if waited else wait_seconds)
+    # One process: its own cells are on disk or failed. Several: after the barrier only the file
+    # system's delay is left; without one, the file check is the wait.
+    missing = unfinished(out, list(spec.cells), 0.0 if count == 1 else VISIBLE_SECONDS if waited else wait_seconds)
     if missing:
         raise ExperimentError(f"{len(missing)} cell(s) have no summary.json: "
                               + ", ".join(f"{c.name} (process {owner(c.index, count)})" for c in missing)
