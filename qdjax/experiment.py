@@ -23,8 +23,9 @@ uses in jax 0.10 and 0.11): it works on the CPU, because it is a message to the 
 rather than a collective over devices (`multihost_utils.sync_global_devices` is a psum, which
 a CPU backend without cross-process collectives cannot run), it needs no polling, and it knows
 a finished process from a slow one. A process whose cell failed still reaches the barrier (then
-fails), so process 0 is never left waiting for it; one stopped by a signal checkpoints and exits,
-and the coordination service then fails the others' wait. After the barrier process 0 waits up to
+fails), having told the coordinator's key-value store which cell failed, so process 0 is never
+left waiting for it and names it at once; one stopped by a signal checkpoints and exits, and the
+coordination service then fails the others' wait. After the barrier process 0 waits up to
 `VISIBLE_SECONDS` for each cell's summary.json to appear on the shared file system (NFS caches
 directory listings), names the cells that have none (unfinished: rerun with --resume), and
 otherwise writes the report (`qdjax.report`) from the folders on disk. Without a usable client
@@ -123,19 +124,25 @@ def _client():
     return client if hasattr(client, "wait_at_barrier") else None
 
 
-def barrier(seconds: float) -> bool:
-    """Wait until every process is here (see the module docstring); False if there is no
-    coordination service to wait with (one process)."""
+def barrier(seconds: float, failed: str = "") -> dict[int, str] | None:
+    """Wait until every process is here (see the module docstring), each telling the others which
+    of its cells failed (`failed`: their names, or ""); returns {process: its failed cells} on
+    process 0, {} on the others, None where there is no coordination service (one process)."""
     client = _client() if jax.process_count() > 1 else None
     if client is None:
-        return False
+        return None
+    pid = jax.process_index()
     try:
-        client.wait_at_barrier(BARRIER, timeout_in_ms=int(min(seconds, 2**31 / 1000 - 1) * 1000))
+        client.key_value_set(f"{BARRIER}/{pid}", failed or "-")
+        client.wait_at_barrier(BARRIER, int(min(seconds, 2**31 / 1000 - 1) * 1000))  # (key, ms): as jax passes them
+        if pid != 0:
+            return {}
+        told = {i: client.blocking_key_value_get(f"{BARRIER}/{i}", 60_000) for i in range(jax.process_count())}
     except Exception as e:  # jax's runtime error: a process died, or the time ran out
-        raise ExperimentError(f"process {jax.process_index()} gave up waiting for the other processes "
+        raise ExperimentError(f"process {pid} gave up waiting for the other processes "
                               f"({type(e).__name__}: {str(e).strip().splitlines()[0]}); the cells without a "
                               "summary.json are unfinished: rerun the same command with --resume") from None
-    return True
+    return {i: "" if v == "-" else v for i, v in told.items()}
 
 
 def unfinished(out: Path, cells: list[Cell], seconds: float, poll: float = 1.0) -> list[Cell]:
@@ -151,7 +158,12 @@ def unfinished(out: Path, cells: list[Cell], seconds: float, poll: float = 1.0) 
 def _plan(spec: Spec, cell: Cell, out: Path, *, overwrite: bool, resume: bool, devices, chunk_steps,
           checkpoint_seconds: float) -> run_lib.Plan:
     settings, env_params = cell.split()
-    return run_lib.plan_run(cell.algo, cell.env, spec.budget, spec.seeds, out / cell.name, settings=settings,
+    folder = out / cell.name
+    if resume and not any((folder / f).exists() for f in (run_lib.CHECKPOINT, "summary.json")):
+        # Never started, or stopped before its first checkpoint (an experiment cut short before
+        # this cell): there is nothing to continue, so --resume starts it (`qdjax run` refuses).
+        resume, overwrite = False, True
+    return run_lib.plan_run(cell.algo, cell.env, spec.budget, spec.seeds, folder, settings=settings,
                             env_params=env_params, overwrite=overwrite, resume=resume, chunk_steps=chunk_steps,
                             checkpoint_seconds=checkpoint_seconds, from_text=True, devices=devices)
 
@@ -188,26 +200,31 @@ def run_experiment(spec: Spec, out: str | Path, *, overwrite: bool = False, resu
     n_devices = len(run_lib.select_devices(devices))
     print(f"qdjax: process {pid} of {count}: {len(mine)} of {len(spec.cells)} cells "
           f"({', '.join(c.name for c in mine) or 'none'}) on {n_devices} local device(s)", file=sys.stderr, flush=True)
-    failure = None
+    failure, failed = None, ""
     for cell in mine:
         try:
             summary = run_lib.execute(plans.pop(cell.name), progress, checkpoint_seconds, plots)
         except Stopped:
             raise  # checkpointed: the others' barrier fails when this process leaves
         except Exception as e:  # reach the barrier anyway, so that no process waits for this one
-            failure = e
+            failure, failed = e, cell.name
             break
         state = "already finished" if summary.get("already_finished") else f"{summary['wall_seconds']:.1f} s"
         print(f"qdjax: process {pid}: {cell.name} done ({state}; coverage {summary['coverage_mean']:.2f} %)",
               file=sys.stderr, flush=True)
-    waited = barrier(wait_seconds)
+    told = barrier(wait_seconds, failed)
     if failure is not None:
         raise failure
     if pid != 0:
         return None
+    failures = [f"{name} (process {i})" for i, name in (told or {}).items() if name]
+    if failures:  # known at once: no need to wait for their files
+        raise ExperimentError(f"cell(s) failed: {', '.join(failures)} (see that process's output); the cells "
+                              "without summary.json are unfinished: rerun with --resume")
     # One process: its own cells are on disk or failed. Several: after the barrier only the file
-    # system's delay is left; without one, the file check is the wait.
-    missing = unfinished(out, list(spec.cells), 0.0 if count == 1 else VISIBLE_SECONDS if waited else wait_seconds)
+    # system's delay is left; without a barrier, the file check is the wait.
+    missing = unfinished(out, list(spec.cells), 0.0 if count == 1 else VISIBLE_SECONDS if told is not None
+                         else wait_seconds)
     if missing:
         raise ExperimentError(f"{len(missing)} cell(s) have no summary.json: "
                               + ", ".join(f"{c.name} (process {owner(c.index, count)})" for c in missing)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -147,10 +148,19 @@ def test_one_process_writes_every_cell_as_qdjax_run_does_and_the_report(single):
     assert (one / "report.png").read_bytes()[:4] == b"\x89PNG"
 
 
-def test_a_finished_experiment_resumes_without_running(capsys, single):
-    code, out, _ = run_cli(capsys, "experiment", single / "spec.toml", "--out", single / "one", "--resume",
-                           "--no-progress", "--no-plots")
-    assert code == 0 and "ns__point2d: coverage" in out
+def test_resume_keeps_finished_cells_and_starts_the_unstarted_ones(capsys, single, tmp_path):
+    again = tmp_path / "again"
+    shutil.copytree(single / "one", again)
+    shutil.rmtree(again / CELLS[1])  # an experiment cut short before its second cell
+    (again / "report.json").unlink()
+    before = (again / CELLS[0] / "summary.json").read_bytes()
+    code, out, err = run_cli(capsys, "experiment", single / "spec.toml", "--out", again, "--resume", "--no-progress",
+                             "--no-plots")
+    assert code == 0 and "ns__point2d done (already finished" in err and "rs__point2d: coverage" in out
+    assert (again / CELLS[0] / "summary.json").read_bytes() == before
+    assert same_folders(again / CELLS[1], single / "one" / CELLS[1]) == []
+    assert json.loads((again / "report.json").read_text())["cells"][1]["coverage"] == \
+        json.loads((single / "one" / "report.json").read_text())["cells"][1]["coverage"]
     code, _, err = run_cli(capsys, "experiment", single / "spec.toml", "--out", single / "one", "--no-progress")
     assert code == 2 and "exists and is not empty" in err
 
