@@ -59,7 +59,7 @@ def _parser() -> argparse.ArgumentParser:
     x.add_argument("--out", required=True, help="experiment folder: one run folder per cell, and the report")
     x.add_argument("--overwrite", action="store_true", help="replace the cells' results in non-empty folders")
     x.add_argument("--resume", action="store_true", help="continue each cell from its checkpoint (finished cells "
-                                                         "are kept); any process and device count")
+                   "are kept, unstarted ones start); any process and device count")
     x.add_argument("--distributed", action="store_true",
                    help="initialize jax.distributed from the cluster's environment (SLURM, Open MPI); automatic "
                         "when srun or mpirun started several tasks")

@@ -18,12 +18,14 @@ same way everywhere; each plans (folder, checkpoint) only its own cells, which n
 touches.
 
 Barrier. When its cells are done, a process waits at a barrier of JAX's coordination service
-(the distributed client's `wait_at_barrier`, the one `jax.experimental.array_serialization`
-uses in jax 0.10 and 0.11): it works on the CPU, because it is a message to the coordinator
-rather than a collective over devices (`multihost_utils.sync_global_devices` is a psum, which
-a CPU backend without cross-process collectives cannot run), it needs no polling, and it knows
-a finished process from a slow one. A process whose cell failed still reaches the barrier (then
-fails), having told the coordinator's key-value store which cell failed, so process 0 is never
+(the distributed client's `wait_at_barrier` and key-value store, which JAX's own array
+serialization waits with; checked here with jax 0.10.2), not at
+`multihost_utils.sync_global_devices`: that one is a psum compiled over every device of every
+process, so it would set up cross-process collectives (Gloo on CPUs, NCCL on GPUs) for one
+call, and a process that failed could not say which cell. The service's barrier is a message to
+process 0's coordinator: it runs on CPUs and GPUs alike, needs no polling, knows a finished
+process from a slow one, and `--wait` bounds it. A process whose cell failed still reaches the
+barrier (then fails), having put the cell's name in the key-value store, so process 0 is never
 left waiting for it and names it at once; one stopped by a signal checkpoints and exits, and the
 coordination service then fails the others' wait. After the barrier process 0 waits up to
 `VISIBLE_SECONDS` for each cell's summary.json to appear on the shared file system (NFS caches
@@ -105,6 +107,9 @@ def initialize(distributed: bool = False, coordinator: str | None = None, num_pr
     one_task_per_node = (cluster == "slurm" and "JAX_LOCAL_DEVICE_IDS" not in env
                          and env.get("SLURM_STEP_NUM_TASKS", env["SLURM_NTASKS"])
                          == env.get("SLURM_STEP_NUM_NODES", env.get("SLURM_JOB_NUM_NODES")))
+    # (A hang here means a process of the launch never started: say what is being waited for.)
+    print(f"qdjax: starting jax.distributed from the {cluster or 'detected'} environment (up to {timeout_seconds} s)",
+          file=sys.stderr, flush=True)
     jax.distributed.initialize(initialization_timeout=timeout_seconds)
     if one_task_per_node:
         # JAX restricted this process to the GPU of SLURM_LOCALID (0): with one process per node

@@ -203,3 +203,29 @@ def test_two_processes_split_the_cells_and_report_the_same_numbers(single, tmp_p
     strip = lambda rows: [{k: v for k, v in r.items() if k not in PLACE} for r in rows]
     assert strip(two["cells"]) == strip(one["cells"])
     assert sorted(p.name for p in out.iterdir()) == sorted(CELLS + ["report.json", "report.md", "report.png"])
+
+
+SLURM = {"SLURM_JOB_ID": "7", "SLURM_STEP_NODELIST": "n[1-2]", "SLURM_PROCID": "0", "SLURM_LOCALID": "0"}
+
+
+@pytest.mark.parametrize("env,detected,visible", [
+    ({}, None, None),
+    ({**SLURM, "SLURM_NTASKS": "1"}, None, None),  # one task: a plain run inside an allocation
+    ({**SLURM, "SLURM_NTASKS": "2", "SLURM_STEP_NUM_TASKS": "2", "SLURM_STEP_NUM_NODES": "2"}, "slurm", "all"),
+    ({**SLURM, "SLURM_NTASKS": "8", "SLURM_STEP_NUM_TASKS": "8", "SLURM_STEP_NUM_NODES": "2"}, "slurm", None),
+    ({"OMPI_MCA_orte_hnp_uri": "1.0;tcp://h:1", "OMPI_COMM_WORLD_SIZE": "4"}, "ompi", None),
+])
+def test_cluster_launches_start_jax_distributed(monkeypatch, env, detected, visible):
+    for k in [k for k in os.environ if k.startswith(("SLURM_", "OMPI_", "JAX_LOCAL"))]:
+        monkeypatch.delenv(k)
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    calls, updates = [], {}
+    monkeypatch.setattr(experiment.jax.distributed, "initialize", lambda *a, **k: calls.append((a, k)))
+    monkeypatch.setattr(experiment.jax.config, "update", lambda name, value: updates.setdefault(name, value))
+    assert experiment.detected_cluster() == detected
+    assert experiment.initialize() == (detected is not None) and len(calls) == (detected is not None)
+    assert updates.get("jax_cuda_visible_devices") == visible  # one task per node: all its GPUs
+    calls.clear()
+    assert experiment.initialize(coordinator="h:1", num_processes=2, process_id=1)
+    assert calls == [(("h:1", 2, 1), {"initialization_timeout": 300})]
