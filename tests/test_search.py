@@ -39,15 +39,17 @@ class Rosenbrock:
 
 
 def test_ns_and_serene_run_on_a_task_defined_here():
+    """The same algorithms and budgets as the ask/tell test below, so the compiled init and step
+    are shared with it (the tests' persistent compilation cache)."""
     task = Rosenbrock()
-    ns = qdjax.make("ns", task, 1000, **SMALL)
-    serene = qdjax.make("serene", task, 3000, **SERENE_SMALL)
-    _, hn, _ = run_search(ns, [0, 1])
-    s, hs, _ = run_search(serene, [0])
-    assert hn.final("evaluations").tolist() == [1000, 1000] and hn.final("coverage").min() > 5.0
-    assert hs.final("evaluations").tolist() == [3000]
-    assert hs.final("max_reward")[0, 0] > 0.9  # the emitters climb to the centre
-    assert int(hs.final("emitters_created")[0]) > 0
+    ns = qdjax.make("ns", task, 420, **SMALL)
+    serene = qdjax.make("serene", task, 2500, **SERENE_SMALL)
+    _, mn = step_run(ns, jax.random.key(3))
+    _, ms = step_run(serene, jax.random.key(3))
+    assert int(mn.evaluations) == 420 and float(mn.coverage) > 5.0
+    assert int(ms.evaluations) == 2500
+    assert float(ms.max_reward[0]) > 0.9  # the emitters climb to the centre
+    assert int(ms.emitters_created) > 0
 
 
 def simulate(genomes: np.ndarray) -> Outcome:
