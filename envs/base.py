@@ -123,18 +123,6 @@ def area_reward(point, centers, radii):
     return reward.astype(jnp.float32), area.astype(jnp.int32)
 
 
-def _segment_runs(indices: tuple[int, ...]) -> list[tuple[int, int]]:
-    """Steps between consecutive samples as runs of (length, repeats)."""
-    lengths = np.diff(np.array((0,) + tuple(i + 1 for i in indices)))
-    runs: list[tuple[int, int]] = []
-    for n in lengths:
-        if runs and runs[-1][0] == n:
-            runs[-1] = (int(n), runs[-1][1] + 1)
-        else:
-            runs.append((int(n), 1))
-    return runs
-
-
 def rollout(env: Env, genome, n_samples: int = 1, with_render: bool = False, unroll: int = 1,
             rounding: str = "ceil", indices: tuple[int, ...] | None = None, signature: PathSignature | None = None):
     """One episode of one genome; `evaluate` is its vmap. Returns an unbatched Rollout. The K
@@ -143,9 +131,20 @@ def rollout(env: Env, genome, n_samples: int = 1, with_render: bool = False, unr
     if indices is None:
         indices = sample_indices(env.episode_length, n_samples, rounding)
     track = _SignatureTrack(env, signature) if signature is not None else None
+    # One loop over every step (one compiled step body, whatever the sample times): step t
+    # writes the state it reached into its sample's slot, or into a spare slot K where no
+    # sample is taken. Repeated indices share a slot. Nothing per time step is stored.
+    unique, inverse = np.unique(np.asarray(indices, np.int64), return_inverse=True)
+    slots = np.full(env.episode_length, len(unique), np.int32)
+    slots[unique] = np.arange(len(unique), dtype=np.int32)
+    slots = jnp.asarray(slots)
+
+    def record(state):
+        rs = env.render_state(state) if with_render else jnp.zeros((0,), jnp.float32)
+        return env.descriptor(state), rs
 
     def one_step(carry, _):
-        state, t, steps, sig = carry
+        state, t, steps, sig, samples = carry
         action = env.controller(params, env.observe(state), t)
         new = env.step(state, action, t)
         finished = jnp.bool_(False)
@@ -158,36 +157,23 @@ def rollout(env: Env, genome, n_samples: int = 1, with_render: bool = False, unr
             steps = steps + 1
         if track is not None:
             sig = track.update(sig, env.descriptor(new), (t > 0) & ~finished)
-        return (new, t + 1, steps, sig), None
-
-    def segment(carry, length):
-        carry, _ = jax.lax.scan(one_step, carry, None, length=length, unroll=max(1, min(unroll, length)))
-        state = carry[0]
-        rs = env.render_state(state) if with_render else jnp.zeros((0,), jnp.float32)
-        return carry, (env.descriptor(state), rs)
+        samples = jax.tree.map(lambda buf, x: buf.at[slots[t]].set(x), samples, record(new))
+        return (new, t + 1, steps, sig, samples), None
 
     state0 = env.reset()
-    carry = (state0, jnp.int32(0), jnp.int32(0), track.init(env.descriptor(state0)) if track else None)
-    points, render_states = [], []
-    # Equal gaps between samples share one compiled loop (a scan over segments); the rest get
-    # their own. Either way nothing per time step is stored.
-    for length, repeats in _segment_runs(tuple(indices)):
-        if repeats == 1:
-            carry, (p, rs) = segment(carry, length)
-            points.append(p[None])
-            render_states.append(rs[None])
-        else:
-            carry, (p, rs) = jax.lax.scan(lambda c, _: segment(c, length), carry, None, length=repeats)
-            points.append(p)
-            render_states.append(rs)
-    state, _, steps, sig = carry
+    samples0 = jax.tree.map(lambda x: jnp.zeros((len(unique) + 1,) + x.shape, x.dtype), record(state0))
+    carry = (state0, jnp.int32(0), jnp.int32(0), track.init(env.descriptor(state0)) if track else None, samples0)
+    carry, _ = jax.lax.scan(one_step, carry, None, length=env.episode_length,
+                            unroll=max(1, min(unroll, env.episode_length)))
+    state, _, steps, sig, (points, render_states) = carry
+    pick = jnp.asarray(inverse.reshape(-1))
     reward, area = env.reward(state)
     return Rollout(
         descriptor=env.descriptor(state),
         reward=reward,
         area=area,
-        points=jnp.concatenate(points),
-        render_states=jnp.concatenate(render_states),
+        points=points[pick],
+        render_states=render_states[pick],
         steps=steps,
         signature=track.finish(sig) if track else None,
     )
