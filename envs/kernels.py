@@ -1,17 +1,21 @@
-"""Fused rollout kernels: HardMaze's whole episode in one Pallas call (issue #16).
+"""Fused rollout kernels: a fastsim env's whole episode in one Pallas call (issue #16).
 
-This module owns the fused HardMaze rollout and the rule that picks it. On a GPU the jnp
-rollout (`envs.base.rollout`, a scan over `env.step`) launches several small kernels per time
-step, so at small batches it is launch-bound; `hardmaze_rollout_pallas` instead runs every step
-of the episode (controller, lasers, bumpers, collision, movement, the K sampled positions) for a
-block of genomes inside one Pallas program written for the Triton backend: a grid over blocks
-of genomes, per-robot state as [block] vectors, a `fori_loop` over time steps, the weights
-loaded once before it, and the pixel world's tables (`envs.fastsim.PixelWorld`) read by integer
-index arrays from flat int32 refs. It follows fastsim's formulas (it calls `fastsim.drive`
-itself and mirrors `pixel_contacts` and `pixel_lasers` step for step, in float32), so it agrees
-with the jnp path to float rounding; the jnp rollout stays the reference and the CPU path. Only
-the default world model is fused: collision="pixel", lasers="pixel" and an `MLPController`
-("serene"); `evaluate` falls back to the jnp rollout for anything else (`use_fused`).
+This module owns the fused rollouts' shared machinery, the HardMaze kernel and the rule that
+picks a kernel. On a GPU the jnp rollout (`envs.base.rollout`, a scan over `env.step`) launches
+several small kernels per time step, so at small batches it is launch-bound; a fused rollout
+instead runs every step of the episode (controller, lasers, bumpers, collision, movement, the K
+sampled positions) for a block of genomes inside one Pallas program written for the Triton
+backend: a grid over blocks of genomes, per-robot state as [block] vectors, a `fori_loop` over
+time steps, the weights loaded once before it, and the pixel world's tables
+(`envs.fastsim.PixelWorld`) read by integer index arrays from flat int32 refs. `launch` runs any
+env's `Model` (its start state, step and final outputs) that way; `contacts`, `lasers` and `mlp`
+are the senses and the controller every model shares. They follow fastsim's formulas (calling
+`fastsim.drive` itself and mirroring `pixel_contacts` and `pixel_lasers` step for step, in
+float32), so the kernels agree with the jnp path to float rounding; the jnp rollout stays the
+reference and the CPU path. Only the default world models are fused: HardMaze with
+collision="pixel", lasers="pixel" and an `MLPController` ("serene") here, the default CollectBall
+in `envs.kernels_collectball`; `evaluate` falls back to the jnp rollout for anything else
+(`use_fused`).
 """
 from __future__ import annotations
 
@@ -19,6 +23,7 @@ import dataclasses
 import functools
 import math
 import os
+from typing import Any, ClassVar, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -39,16 +44,26 @@ def _pow2(n: int) -> int:
     return 1 << max(0, int(n) - 1).bit_length()
 
 
-def supported(env) -> bool:
-    """Whether the fused kernel implements `env`: a HardMaze with the default pixel world model
-    (collision="pixel", lasers="pixel") and a `MLPController` (controller_kind="serene")."""
+def _supported_maze(env) -> bool:
+    """A HardMaze with the default pixel world model (collision="pixel", lasers="pixel"), a
+    `MLPController` (controller_kind="serene") and HardMaze's own step."""
     from envs.hardmaze import HardMaze  # envs.hardmaze imports envs.base, which imports this lazily
 
     if not (isinstance(env, HardMaze) and env.collision == "pixel" and env.lasers == "pixel"
-            and isinstance(env.controller, MLPController) and not env.can_terminate):
+            and isinstance(env.controller, MLPController) and not env.can_terminate
+            and type(env).step is HardMaze.step and type(env).observe is HardMaze.observe):
         return False
     sizes = env.controller.layer_sizes  # the kernel feeds lasers then bumpers, drives two wheels
     return sizes[0] == len(env.robot.laser_angles_deg) + 2 and sizes[-1] == 2
+
+
+def supported(env) -> bool:
+    """Whether a fused kernel implements `env`: a HardMaze with the default pixel world model and
+    a `MLPController` (`hardmaze_rollout_pallas`), or a CollectBall with all its default settings
+    (`envs.kernels_collectball.collectball_rollout_pallas`)."""
+    from envs import kernels_collectball
+
+    return _supported_maze(env) or kernels_collectball.supported(env)
 
 
 def use_fused(env, fused: bool | None = None, with_render: bool = False, signature=None) -> bool:
@@ -198,58 +213,80 @@ def mlp(controller: MLPController, weights, obs):
 
 
 # --------------------------------------------------------------------------------------------
-# The kernel.
+# The shared launcher: one program per block of genomes runs a model's whole episode.
+
+
+class Model(Protocol):
+    """What one env's fused episode supplies to `launch`: its env (for `env.controller`,
+    `env.pixels`, `env.episode_length`), `final_rows` (how many int32 [block] vectors `final`
+    returns: written out once at the end), and the per-robot state as a pytree of [block]
+    vectors, the pose first."""
+
+    env: Any
+    final_rows: int
+
+    def init(self, block: int) -> Any: ...
+
+    def step(self, carry: Any, weights: list, refs: dict) -> Any: ...
+
+    def position(self, carry: Any) -> tuple[jax.Array, jax.Array]: ...
+
+    def final(self, carry: Any) -> list[jax.Array]: ...
+
+
+def start_vector(value, block: int):
+    """A [block] vector of a start-state scalar (float32, or int32 for an integer value)."""
+    value = np.asarray(value)
+    dtype = jnp.int32 if np.issubdtype(value.dtype, np.integer) else jnp.float32
+    return jnp.full((block,), value.item(), dtype)
+
+
+def start_state(env):
+    """env.reset() as numpy values, computed while tracing (the kernel's constants)."""
+    with jax.ensure_compile_time_eval():
+        return jax.tree.map(np.asarray, env.reset())
 
 
 def _rollout_kernel(genome_ref, slot_ref, obstacle_ref, mask_ref, index_ref, checks_ref, line_ref,
-                    x_out, y_out, points_out, *, env, tables: Tables, block: int, batch_pad: int):
+                    x_out, y_out, points_out, *final_out, model: Model, block: int, batch_pad: int):
     """One program: the whole episode of `block` genomes. genome_ref (genes_pad, block) is this
     block's genomes gene-major; slot_ref (T_pad,) the sample slot of each step (the trash slot K
     where nothing is sampled); the rest are the whole flat tables. Writes the final x, y
-    (block,) and, at each step, x and y into points_out[(slot * 2 + c) * batch_pad + genome]."""
+    (block,), at each step x and y into points_out[(slot * 2 + c) * batch_pad + genome], and at
+    the end the model's `final` rows into final_out[row * batch_pad + genome]."""
     from jax.experimental import pallas as pl
 
-    robot, world, controller = env.robot, env.pixels, env.controller
-    refs = {"obstacle": obstacle_ref, "index": index_ref, "checks": checks_ref, "line": line_ref}
-    weights = [genome_ref[k, :] for k in range(controller.genome_size)]  # once, before the loop
+    refs = {"obstacle": obstacle_ref, "disk_mask": mask_ref, "index": index_ref, "checks": checks_ref,
+            "line": line_ref}
+    weights = [genome_ref[k, :] for k in range(model.env.controller.genome_size)]  # once, before the loop
     lane = pl.program_id(0) * block + jax.lax.broadcasted_iota(jnp.int32, (block,), 0)
-    with jax.ensure_compile_time_eval():  # constants: the start pose and its lasers, from the env itself
-        start = jax.tree.map(np.asarray, env.reset())
-    full = lambda v: jnp.full((block,), float(v), jnp.float32)
-    init = (full(start.pose.x), full(start.pose.y), full(start.pose.theta),
-            *(full(v) for v in np.asarray(start.lasers)), *(full(v) for v in np.asarray(start.bumpers)))
-    n_lasers = len(robot.laser_angles_deg)
 
     def step(t, carry):
-        x, y, theta = carry[:3]
-        action = mlp(controller, weights, carry[3:])
-        new = fastsim.drive(robot, fastsim.Pose(x, y, theta), action[0], action[1])  # fastsim.move
-        hit, left, right = contacts(world, mask_ref, new.x, new.y, new.theta)
-        x, y, theta = jnp.where(hit, x, new.x), jnp.where(hit, y, new.y), new.theta
-        readings = lasers(robot, world, tables, refs, x, y, theta)
+        carry = model.step(carry, weights, refs)
+        x, y = model.position(carry)
         slot = slot_ref[t]
         points_out[(slot * 2) * batch_pad + lane] = x
         points_out[(slot * 2 + 1) * batch_pad + lane] = y
-        return (x, y, theta, *readings[:n_lasers], left.astype(jnp.float32), right.astype(jnp.float32))
+        return carry
 
-    x, y, *_ = jax.lax.fori_loop(0, int(env.episode_length), step, init)
+    carry = jax.lax.fori_loop(0, int(model.env.episode_length), step, model.init(block))
+    x, y = model.position(carry)
     x_out[...] = x
     y_out[...] = y
+    for row, value in enumerate(model.final(carry)):
+        final_out[0][row * batch_pad + lane] = value
 
 
-def hardmaze_rollout_pallas(env, genomes, indices: tuple[int, ...], interpret: bool = False,
-                            block: int | None = None, num_warps: int | None = None, debug: bool = False) -> Rollout:
-    """The fused rollout of a batch of genomes (B, genome_size) on a supported HardMaze
-    (`supported`): the Rollout `envs.base.evaluate(env, genomes, indices=indices)` returns
-    (render_states (B, K, 0), signature None), from one Pallas call. `block` genomes per
-    program (a power of two; default `default_block(B)`); `interpret` runs Pallas' interpreter
-    (any backend, slow); `num_warps` is passed to Triton; `debug` prints the kernel's jaxpr and
-    Triton module while lowering."""
+def launch(model: Model, genomes, indices: tuple[int, ...], name: str, interpret: bool = False,
+           block: int | None = None, num_warps: int | None = None, debug: bool = False):
+    """Runs `model`'s episode for a batch of genomes (B, genome_size) in one Pallas call.
+    Returns (x (B,), y (B,), the positions at the sample steps `indices` (B, K, 2), the model's
+    final int32 rows (rows, B) or None). `block` genomes per program (a power of two; default
+    `default_block(B)`); `interpret` runs Pallas' interpreter (any backend, slow); `num_warps`
+    is passed to Triton; `debug` prints the kernel's jaxpr and Triton module while lowering."""
     from jax.experimental import pallas as pl
 
-    if not supported(env):
-        raise ValueError(f"the fused rollout supports HardMaze(collision='pixel', lasers='pixel', "
-                         f"controller_kind='serene') only, not {env!r}")
+    env = model.env
     genomes = jnp.asarray(genomes, jnp.float32)
     size = env.controller.genome_size
     if genomes.ndim != 2 or genomes.shape[1] != size:
@@ -276,8 +313,17 @@ def hardmaze_rollout_pallas(env, genomes, indices: tuple[int, ...], interpret: b
 
     tables = Tables.of(env.pixels)
     table_arrays = [slots, tables.obstacle, tables.disk_mask, tables.index, tables.checks, tables.line]
-    whole = lambda a: pl.BlockSpec(a.shape, lambda i: (0,))
-    kernel = lambda *refs: _rollout_kernel(*refs, env=env, tables=tables, block=block, batch_pad=batch_pad)
+    whole = lambda shape: pl.BlockSpec(shape, lambda i: (0,))
+    lanes = pl.BlockSpec((block,), lambda i: (i,))
+    out_specs = [lanes, lanes, whole((points_size,))]
+    out_shape = [jax.ShapeDtypeStruct((batch_pad,), jnp.float32), jax.ShapeDtypeStruct((batch_pad,), jnp.float32),
+                 jax.ShapeDtypeStruct((points_size,), jnp.float32)]
+    rows = int(model.final_rows)
+    if rows:  # written flat by every program at its own lanes, as the points are
+        final_size = _pow2(rows * batch_pad)
+        out_specs.append(whole((final_size,)))
+        out_shape.append(jax.ShapeDtypeStruct((final_size,), jnp.int32))
+    kernel = lambda *refs: _rollout_kernel(*refs, model=model, block=block, batch_pad=batch_pad)
     params = {}
     if not interpret:
         from jax.experimental.pallas import triton as plgpu
@@ -286,35 +332,93 @@ def hardmaze_rollout_pallas(env, genomes, indices: tuple[int, ...], interpret: b
         # GPU pallas_call to Mosaic GPU (jax_pallas_use_mosaic_gpu defaults to True).
         warps = {} if num_warps is None else {"num_warps": int(num_warps)}
         params["compiler_params"] = plgpu.CompilerParams(**warps)
-    x, y, points = pl.pallas_call(
+    x, y, points, *final = pl.pallas_call(
         kernel,
         grid=(n_blocks,),
-        in_specs=[pl.BlockSpec((genes_pad, block), lambda i: (0, i))] + [whole(a) for a in table_arrays],
-        out_specs=[pl.BlockSpec((block,), lambda i: (i,)), pl.BlockSpec((block,), lambda i: (i,)),
-                   pl.BlockSpec((points_size,), lambda i: (0,))],
-        out_shape=[jax.ShapeDtypeStruct((batch_pad,), jnp.float32), jax.ShapeDtypeStruct((batch_pad,), jnp.float32),
-                   jax.ShapeDtypeStruct((points_size,), jnp.float32)],
+        in_specs=[pl.BlockSpec((genes_pad, block), lambda i: (0, i))] + [whole(a.shape) for a in table_arrays],
+        out_specs=out_specs,
+        out_shape=out_shape,
         interpret=interpret,
         debug=debug,
-        name="hardmaze_rollout",
+        name=name,
         **params,
     )(g, *(jnp.asarray(a) for a in table_arrays))
 
-    x, y = x[:batch], y[:batch]
     sampled = points[: n_slots * 2 * batch_pad].reshape(n_slots, 2, batch_pad)[:, :, :batch]
     sampled = jnp.transpose(sampled, (2, 0, 1))[:, jnp.asarray(inverse.reshape(-1))]  # (B, K, 2)
+    final_rows = final[0][: rows * batch_pad].reshape(rows, batch_pad)[:, :batch] if rows else None
+    return x[:batch], y[:batch], sampled, final_rows
+
+
+def fused_rollout(env, genomes, indices: tuple[int, ...], **kwargs) -> Rollout:
+    """The fused rollout of whichever supported env this is (`supported`)."""
+    from envs.collectball import CollectBall
+
+    if isinstance(env, CollectBall):
+        from envs.kernels_collectball import collectball_rollout_pallas
+
+        return collectball_rollout_pallas(env, genomes, indices, **kwargs)
+    return hardmaze_rollout_pallas(env, genomes, indices, **kwargs)
+
+
+# --------------------------------------------------------------------------------------------
+# HardMaze
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MazeModel:
+    """HardMaze's episode: the carry is (x, y, theta, lasers..., left, right bumpers)."""
+
+    env: Any
+    final_rows: ClassVar[int] = 0
+
+    def init(self, block: int):
+        start = start_state(self.env)
+        return tuple(start_vector(v, block) for v in (start.pose.x, start.pose.y, start.pose.theta,
+                                                       *start.lasers, *start.bumpers))
+
+    def position(self, carry):
+        return carry[0], carry[1]
+
+    def step(self, carry, weights, refs):
+        env = self.env
+        robot, world = env.robot, env.pixels
+        x, y, theta = carry[:3]
+        action = mlp(env.controller, weights, carry[3:])
+        new = fastsim.drive(robot, fastsim.Pose(x, y, theta), action[0], action[1])  # fastsim.move
+        hit, left, right = contacts(world, refs["disk_mask"], new.x, new.y, new.theta)
+        x, y, theta = jnp.where(hit, x, new.x), jnp.where(hit, y, new.y), new.theta
+        readings = lasers(robot, world, Tables.of(world), refs, x, y, theta)
+        return (x, y, theta, *readings, left.astype(jnp.float32), right.astype(jnp.float32))
+
+    def final(self, carry):
+        return []
+
+
+def hardmaze_rollout_pallas(env, genomes, indices: tuple[int, ...], interpret: bool = False,
+                            block: int | None = None, num_warps: int | None = None, debug: bool = False) -> Rollout:
+    """The fused rollout of a batch of genomes (B, genome_size) on a supported HardMaze
+    (`supported`): the Rollout `envs.base.evaluate(env, genomes, indices=indices)` returns
+    (render_states (B, K, 0), signature None), from one Pallas call (`launch`, which documents
+    the other arguments)."""
+    if not _supported_maze(env):
+        raise ValueError(f"the fused rollout supports HardMaze(collision='pixel', lasers='pixel', "
+                         f"controller_kind='serene') only, not {env!r}")
+    x, y, sampled, _ = launch(MazeModel(env), genomes, indices, "hardmaze_rollout", interpret=interpret,
+                              block=block, num_warps=num_warps, debug=debug)
     # Outcomes through the env's own functions, on states that carry only the position.
     state = lambda px, py: _position_state(env, px, py)
     final = jax.vmap(state)(x, y)
     reward, area = jax.vmap(env.reward)(final)
     points_desc = jax.vmap(jax.vmap(lambda p: env.descriptor(state(p[0], p[1]))))(sampled)
+    batch = x.shape[0]
     return Rollout(
         descriptor=jax.vmap(env.descriptor)(final),
         reward=reward,
         area=area,
         points=points_desc,
         render_states=jnp.zeros((batch, len(indices), 0), jnp.float32),
-        steps=jnp.full((batch,), steps_total, jnp.int32),
+        steps=jnp.full((batch,), int(env.episode_length), jnp.int32),
         signature=None,
     )
 
