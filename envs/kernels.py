@@ -242,9 +242,10 @@ def start_vector(value, block: int):
 
 
 def start_state(env):
-    """env.reset() as numpy values, computed while tracing (the kernel's constants)."""
+    """env.reset() as numpy values, computed while tracing (the kernel's constants). Jitted:
+    op by op, CollectBall's reset (lights against every wall) took 6 s of eager dispatches."""
     with jax.ensure_compile_time_eval():
-        return jax.tree.map(np.asarray, env.reset())
+        return jax.tree.map(np.asarray, jax.jit(env.reset)())
 
 
 def _rollout_kernel(genome_ref, slot_ref, obstacle_ref, mask_ref, index_ref, checks_ref, line_ref,

@@ -174,11 +174,8 @@ class BallModel:
         for bx, by, s in zip(c["bx"], c["by"], status):
             dx, dy = bx - x, by - y
             reach.append((s == ON_FLOOR) & (jnp.sqrt(dx * dx + dy * dy) < np.float32(env.grab_radius)))
-        # the first reachable ball in dict order: orders are distinct, so the least is unique
-        keys = [jnp.where(r, o, _INT_MAX) for r, o in zip(reach, order)]
-        least = _reduce(jnp.minimum, keys)
         take = grab & ~any_held & _any(reach)
-        status = [jnp.where(take & r & (k == least), HELD, s) for r, k, s in zip(reach, keys, status)]
+        status = [jnp.where(take & f, HELD, s) for f, s in zip(first_in_order(reach, order), status)]
         bx_new, by_new = [], []
         for k in range(n):
             now_held, is_in = status[k] == HELD, status[k] == COLLECTED
@@ -188,6 +185,15 @@ class BallModel:
         return {"x": nx, "y": ny, "theta": theta, "lasers": list(readings),
                 "bumpers": [left.astype(jnp.float32), right.astype(jnp.float32)], "lights": lit,
                 "bx": bx_new, "by": by_new, "status": status, "order": order}
+
+
+def first_in_order(reach: list, order: list) -> list:
+    """Per ball, whether it is the reachable ball of least order (the first of the code's dict
+    among those within reach; the env's argmin). Orders are distinct (a dropped ball gets the
+    largest plus one), so at most one is."""
+    keys = [jnp.where(r, o, _INT_MAX) for r, o in zip(reach, order)]
+    least = _reduce(jnp.minimum, keys)
+    return [r & (k == least) for r, k in zip(reach, keys)]
 
 
 def _reduce(op, values: list):
@@ -210,11 +216,16 @@ def collectball_rollout_pallas(env, genomes, indices: tuple[int, ...], interpret
     arguments)."""
     if not supported(env):
         raise ValueError(f"the fused rollout supports CollectBall with its default settings only, not {env!r}")
-    model = BallModel(env)
-    x, y, sampled, status = launch(model, genomes, indices, "collectball_rollout", interpret=interpret,
+    x, y, sampled, status = launch(BallModel(env), genomes, indices, "collectball_rollout", interpret=interpret,
                                    block=block, num_warps=num_warps, debug=debug)
-    batch = x.shape[0]
-    # Outcomes through the env's own functions, on states that carry what they read.
+    return outcomes(env, x, y, sampled, status)
+
+
+def outcomes(env, x, y, sampled, status) -> Rollout:
+    """The Rollout from the kernel's outputs (`launch`: final x, y (B,), sampled positions
+    (B, K, 2), final ball statuses (6, B)), through the env's own descriptor and reward on states
+    that carry what they read."""
+    batch, k = sampled.shape[:2]
     final = jax.vmap(lambda px, py, st: _state(env, px, py, st))(x, y, status.T)
     reward, area = jax.vmap(env.reward)(final)
     none = jnp.zeros(len(env.ball_positions), jnp.int32)
@@ -224,7 +235,7 @@ def collectball_rollout_pallas(env, genomes, indices: tuple[int, ...], interpret
         reward=reward,
         area=area,
         points=points,
-        render_states=jnp.zeros((batch, len(indices), 0), jnp.float32),
+        render_states=jnp.zeros((batch, k, 0), jnp.float32),
         steps=jnp.full((batch,), int(env.episode_length), jnp.int32),
         signature=None,
     )
