@@ -1,11 +1,12 @@
-"""The fused HardMaze rollout (envs/kernels.py) against the jnp rollout, on the current backend.
+"""The fused rollouts (envs/kernels.py: HardMaze, CollectBall) against the jnp rollout, on the current backend.
 
-Default mode, `time`: for each batch, the median of --repeats calls (after compiling) of the jnp
-rollout (unroll = the env's accelerator_unroll on an accelerator, 1 on the CPU) and of the fused
-Pallas kernel; their agreement: the fraction of final positions within 1 world unit over the
+Default mode, `time`: for each env of --envs (default hardmaze,collectball) and each batch, the
+median of --repeats calls (after compiling) of the jnp rollout (unroll = the env's
+accelerator_unroll on an accelerator, 1 on the CPU) and of the fused Pallas kernel; their agreement: the fraction of final positions within 1 world unit over the
 whole episode (chaos makes long trajectories drift apart under different float rounding), and
-the largest position difference (final and sampled, world units) over a short episode; then a
-sweep of the kernel's block and num_warps at the first batch. A kernel that fails to lower or
+the largest position difference (final and sampled, world units) and the fraction of equal
+rewards and areas over a short episode (rewards: CollectBall's balls collected); then a sweep of
+the kernel's block and num_warps at the first batch. A kernel that fails to lower or
 run is recorded (its error message) and the script goes on. Mode `count`: kernels per time step
 of the jnp rollout of several envs, counted in the compiled HLO (the ops of the innermost while
 body: fusions, custom calls and the rest, divided by the unroll). JSON goes to --out, rewritten
@@ -14,6 +15,7 @@ after every row, so that a run cut off by a time limit keeps what it measured.
   python benchmarks/kernels.py --out $OUT/kernels.json              # on a GPU
   python benchmarks/kernels.py count --out $OUT/kernel_counts.json  # on a GPU
   python benchmarks/kernels.py --interpret --batches 8,20 --episode-length 100 --out /tmp/k.json  # CPU check
+  python benchmarks/kernels.py --envs collectball --batches 200 --out $OUT/k.json  # one env
 """
 from __future__ import annotations
 
@@ -37,7 +39,7 @@ from envs.base import accelerator_unroll, evaluate  # noqa: E402
 from qdjax.genome import random_genomes  # noqa: E402
 from qdjax.run import device_name  # noqa: E402
 
-WORLD = 600.0  # HardMaze's descriptors are positions / 600
+WORLD = 600.0  # HardMaze's and CollectBall's descriptors are positions / 600
 
 
 def timed(fn, *args, repeats: int = 5):
@@ -88,25 +90,36 @@ def header(mode: str, a) -> dict:
 
 
 def fused_fn(env, indices, interpret: bool, **kw):
-    return jax.jit(lambda g: kernels.hardmaze_rollout_pallas(env, g, indices, interpret=interpret, **kw))
+    return jax.jit(lambda g: kernels.fused_rollout(env, g, indices, interpret=interpret, **kw))
 
 
 def time_mode(a):
     out = Path(a.out or Path(__file__).parent / "results" / f"kernels_{jax.default_backend()}.json")
     w = Writer(out, header("time", a))
-    env = envs.make_env("hardmaze", **({"episode_length": a.episode_length} if a.episode_length else {}))
-    short = envs.make_env("hardmaze", episode_length=a.short_length)
+    for name in (a.envs or "hardmaze,collectball").split(","):
+        try:
+            time_env(a, w, name)
+        except Exception as e:  # noqa: BLE001 - one env's failure (e.g. unsupported) does not stop the others
+            w.error(f"env {name}", e)
+
+
+def time_env(a, w: Writer, name: str):
+    """The rows of one env: each batch, then the sweep (see the module's docstring)."""
+    env = envs.make_env(name, **({"episode_length": a.episode_length} if a.episode_length else {}))
+    short = envs.make_env(name, episode_length=a.short_length)
+    if not kernels.supported(env):
+        raise ValueError(f"{name}: no fused kernel for {env!r}")
     on_accelerator = jax.default_backend() != "cpu"
     unroll = accelerator_unroll(env) if on_accelerator else 1
     final = (env.episode_length - 1,)
     jnp_fn = jax.jit(lambda g: evaluate(env, g, indices=final, unroll=unroll, fused=False))
-    short_indices = tuple(range(9, a.short_length, 10))
+    short_indices = tuple(range(9, a.short_length, 10)) or (a.short_length - 1,)
     batches = [int(b) for b in a.batches.split(",")]
     for b in batches:
         genomes = random_genomes(jax.random.PRNGKey(b), b, env.controller.genome_size)
         ref, first, dt = timed(jnp_fn, genomes, repeats=a.repeats)
-        row = {"batch": b, "episode_length": env.episode_length, "jnp_ms": dt * 1e3, "jnp_compile_s": first - dt,
-               "jnp_unroll": unroll, "jnp_us_per_step": dt * 1e6 / env.episode_length,
+        row = {"env": name, "batch": b, "episode_length": env.episode_length, "jnp_ms": dt * 1e3,
+               "jnp_compile_s": first - dt, "jnp_unroll": unroll, "jnp_us_per_step": dt * 1e6 / env.episode_length,
                "block": kernels.default_block(b)}
         try:
             got, first, dt = timed(fused_fn(env, final, a.interpret), genomes, repeats=a.repeats)
@@ -114,37 +127,40 @@ def time_mode(a):
             row.update(fused_ms=dt * 1e3, fused_compile_s=first - dt, fused_us_per_step=dt * 1e6 / env.episode_length,
                        speedup=row["jnp_ms"] / (dt * 1e3), final_within_1=float((d <= 1.0).mean()),
                        final_median_diff=float(np.median(d)), reward_mean_jnp=float(np.mean(ref.reward)),
-                       reward_mean_fused=float(np.mean(got.reward)))
+                       reward_mean_fused=float(np.mean(got.reward)),
+                       reward_equal=float((np.asarray(got.reward) == np.asarray(ref.reward)).mean()))
             # A short episode, where float rounding has not yet been amplified by chaos.
             s_ref = jax.jit(lambda g: evaluate(short, g, indices=short_indices, fused=False))(genomes)
             s_got = fused_fn(short, short_indices, a.interpret)(genomes)
             row.update(short_length=a.short_length,
                        short_max_abs_diff=float(np.abs(np.asarray(s_got.points) - np.asarray(s_ref.points)).max() * WORLD),
                        short_final_max_abs_diff=float(
-                           np.abs(np.asarray(s_got.descriptor) - np.asarray(s_ref.descriptor)).max() * WORLD))
+                           np.abs(np.asarray(s_got.descriptor) - np.asarray(s_ref.descriptor)).max() * WORLD),
+                       short_reward_equal=float((np.asarray(s_got.reward) == np.asarray(s_ref.reward)).mean()),
+                       short_area_equal=float((np.asarray(s_got.area) == np.asarray(s_ref.area)).mean()))
         except Exception as e:  # noqa: BLE001 - a failed lowering is a result: record it and go on
             row["fused_error"] = error_text(e, 600)
-            w.error(f"fused batch {b}", e)
+            w.error(f"fused {name} batch {b}", e)
         w.row(row)
     if a.interpret or not a.sweep:
         return
-    # block and num_warps at the first batch (compiles are the cost: stop at --budget-s)
+    # block and num_warps at the first batch (compiles are the cost: stop at --budget-s per env)
     b = batches[0]
     genomes = random_genomes(jax.random.PRNGKey(b), b, env.controller.genome_size)
     start = time.perf_counter()
     configs = [(blk, None) for blk in (16, 32, 64, 128)] + [(kernels.default_block(b), nw) for nw in (1, 2, 8)]
     for blk, nw in configs:
         if time.perf_counter() - start > a.budget_s:
-            w.doc["sweep_stopped"] = f"after {a.budget_s} s"
+            w.doc.setdefault("sweep_stopped", {})[name] = f"after {a.budget_s} s"
             w.save()
             break
-        row = {"sweep": True, "batch": b, "block": blk, "num_warps": nw}
+        row = {"env": name, "sweep": True, "batch": b, "block": blk, "num_warps": nw}
         try:
             _, first, dt = timed(fused_fn(env, final, False, block=blk, num_warps=nw), genomes, repeats=a.repeats)
             row.update(fused_ms=dt * 1e3, fused_compile_s=first - dt)
         except Exception as e:  # noqa: BLE001
             row["fused_error"] = error_text(e, 600)
-            w.error(f"sweep block={blk} num_warps={nw}", e)
+            w.error(f"sweep {name} block={blk} num_warps={nw}", e)
         w.row(row)
 
 
@@ -216,7 +232,7 @@ def step_loop(hlo: str) -> dict:
 def count_mode(a):
     out = Path(a.out or Path(__file__).parent / "results" / f"kernel_counts_{jax.default_backend()}.json")
     w = Writer(out, header("count", a))
-    for name in a.envs.split(","):
+    for name in (a.envs or "hardmaze,curling,collectball,redundant_arm").split(","):
         try:
             env = envs.make_env(name)
             for unroll in sorted({1, accelerator_unroll(env)}):
@@ -236,17 +252,18 @@ def count_mode(a):
         except Exception as e:  # noqa: BLE001
             w.error(f"count {name}", e)
     if jax.default_backend() == "gpu":
-        # The fused rollout, for comparison: the kernels of one whole call (no loop left outside it).
-        try:
-            env = envs.make_env("hardmaze")
-            genomes = random_genomes(jax.random.PRNGKey(0), a.batch, env.controller.genome_size)
-            f = jax.jit(lambda g: evaluate(env, g, fused=True).descriptor)
-            comps, entry = computations(f.lower(genomes).compile().as_text())
-            ops = Counter(m.group(1) for line in comps[entry] if (m := _OP.search(line)))
-            w.row({"env": "hardmaze", "fused": True, "batch": a.batch, "ops_per_episode": {
-                k: v for k, v in sorted(ops.items()) if k not in _FREE}})
-        except Exception as e:  # noqa: BLE001
-            w.error("count fused hardmaze", e)
+        # The fused rollouts, for comparison: the kernels of one whole call (no loop left outside it).
+        for name in ("hardmaze", "collectball"):
+            try:
+                env = envs.make_env(name)
+                genomes = random_genomes(jax.random.PRNGKey(0), a.batch, env.controller.genome_size)
+                f = jax.jit(lambda g, env=env: evaluate(env, g, fused=True).descriptor)
+                comps, entry = computations(f.lower(genomes).compile().as_text())
+                ops = Counter(m.group(1) for line in comps[entry] if (m := _OP.search(line)))
+                w.row({"env": name, "fused": True, "batch": a.batch, "ops_per_episode": {
+                    k: v for k, v in sorted(ops.items()) if k not in _FREE}})
+            except Exception as e:  # noqa: BLE001
+                w.error(f"count fused {name}", e)
 
 
 def main(argv=None):
@@ -255,12 +272,13 @@ def main(argv=None):
     p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/kernels_<platform>.json)")
     p.add_argument("--batches", default="200,3000,32768", help="time: comma-separated batch sizes")
     p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--episode-length", type=int, default=0, help="time: HardMaze's horizon (0: the env's, 2000)")
+    p.add_argument("--episode-length", type=int, default=0, help="time: the envs' horizon (0: each env's, 2000)")
     p.add_argument("--short-length", type=int, default=100, help="time: the short episode of the max-diff check")
     p.add_argument("--interpret", action="store_true", help="time: Pallas interpret mode (any backend; slow)")
     p.add_argument("--no-sweep", dest="sweep", action="store_false", help="time: skip the block/num_warps sweep")
-    p.add_argument("--budget-s", type=float, default=240.0, help="time: the sweep starts no config after this")
-    p.add_argument("--envs", default="hardmaze,curling,collectball,redundant_arm", help="count: env names")
+    p.add_argument("--budget-s", type=float, default=240.0, help="time: per env, the sweep starts no config after this")
+    p.add_argument("--envs", default=None, help="comma-separated env names (time: those with a fused kernel, default "
+                   "hardmaze,collectball; count: default hardmaze,curling,collectball,redundant_arm)")
     p.add_argument("--batch", type=int, default=200, help="count: batch size")
     a = p.parse_args(argv)
     print(f"{a.mode}: {device_name()}, jax {jax.__version__}", flush=True)
