@@ -234,7 +234,7 @@ class Model(Protocol):
     def final(self, carry: Any) -> list[jax.Array]: ...
 
 
-def start_vector(value, block: int):
+def start_vector(value, block: int) -> jax.Array:
     """A [block] vector of a start-state scalar (float32, or int32 for an integer value)."""
     value = np.asarray(value)
     dtype = jnp.int32 if np.issubdtype(value.dtype, np.integer) else jnp.float32
@@ -373,15 +373,15 @@ class MazeModel:
     env: Any
     final_rows: ClassVar[int] = 0
 
-    def init(self, block: int):
+    def init(self, block: int) -> tuple:
         start = start_state(self.env)
         return tuple(start_vector(v, block) for v in (start.pose.x, start.pose.y, start.pose.theta,
                                                        *start.lasers, *start.bumpers))
 
-    def position(self, carry):
+    def position(self, carry: tuple) -> tuple[jax.Array, jax.Array]:
         return carry[0], carry[1]
 
-    def step(self, carry, weights, refs):
+    def step(self, carry: tuple, weights: list[jax.Array], refs: dict) -> tuple:
         env = self.env
         robot, world = env.robot, env.pixels
         x, y, theta = carry[:3]
@@ -392,7 +392,7 @@ class MazeModel:
         readings = lasers(robot, world, Tables.of(world), refs, x, y, theta)
         return (x, y, theta, *readings, left.astype(jnp.float32), right.astype(jnp.float32))
 
-    def final(self, carry):
+    def final(self, carry: tuple) -> list[jax.Array]:
         return []
 
 

@@ -29,6 +29,7 @@ import numpy as np
 from envs import fastsim
 from envs.base import Rollout
 from envs.controllers import MLPController
+from envs.geometry import Walls
 from envs.kernels import Tables, contacts, lasers, launch, mlp, start_state, start_vector
 
 _INT_MAX = int(np.iinfo(np.int32).max)
@@ -52,29 +53,45 @@ def supported(env) -> bool:
             and ctrl.layer_sizes[-1] == 3)
 
 
-def _wall_frames(walls, x, y):
-    """Per wall: its constants (float32 scalars: ax, ay, hl, hw) and the point's coordinates
-    (u, v) in its frame, as `envs.geometry._local` computes them."""
+_TINY = np.float32(1e-9)  # geometry.ray_distance's floor on a direction's component
+
+
+def _wall_frames(walls: Walls, x: jax.Array, y: jax.Array) -> list[tuple]:
+    """Per wall: (ax, ay) (float32 scalars) and the point's slab offsets in its frame,
+    (-hl - u, hl - u, -hw - v, hw - v) with (u, v) as `envs.geometry._local` computes them.
+    They depend on the point alone, so every target's line of sight shares them."""
     frames = []
     for cx, cy, ax, ay, hl, hw in walls.rows():
-        ax, ay = np.float32(ax), np.float32(ay)
+        ax, ay, hl, hw = (np.float32(v) for v in (ax, ay, hl, hw))
         rx, ry = x - np.float32(cx), y - np.float32(cy)
-        frames.append(((ax, ay, np.float32(hl), np.float32(hw)), rx * ax + ry * ay, ry * ax - rx * ay))
+        u, v = rx * ax + ry * ay, ry * ax - rx * ay
+        frames.append(((ax, ay), (-hl - u, hl - u, -hw - v, hw - v)))
     return frames
 
 
-def ray_distance(frames, cos_a, sin_a, max_range):
+def _inverse(d: jax.Array) -> jax.Array:
+    """1 / d with |d| < 1e-9 read as 1e-9, as geometry.ray_distance guards its slabs."""
+    return 1.0 / jnp.where(jnp.abs(d) < _TINY, _TINY, d)
+
+
+def ray_distance(frames: list[tuple], cos_a: jax.Array, sin_a: jax.Array, max_range: jax.Array) -> jax.Array:
     """`envs.geometry.ray_distance` from the point whose wall frames are `frames` (`_wall_frames`),
-    the walls unrolled: the same slab test, in the same operations."""
-    tiny = np.float32(1e-9)
+    the walls unrolled: the same slab test, in the same operations. Where a wall's axis is
+    (1, 0) or (0, 1) (all of CollectBall's), its direction components are cos_a, sin_a or
+    -cos_a: their reciprocals are computed once for all walls instead of two divisions per wall
+    (bitwise the same: x * 1 + y * 0 is x but for the sign of a zero, which the 1e-9 floor
+    erases, and 1 / -c = -(1 / c) where |c| >= 1e-9)."""
+    inv_cos, inv_sin = _inverse(cos_a), _inverse(sin_a)
     best = None
-    for (ax, ay, hl, hw), u, v in frames:
-        du = cos_a * ax + sin_a * ay
-        dv = sin_a * ax - cos_a * ay
-        inv_u = 1.0 / jnp.where(jnp.abs(du) < tiny, tiny, du)
-        inv_v = 1.0 / jnp.where(jnp.abs(dv) < tiny, tiny, dv)
-        tu1, tu2 = (-hl - u) * inv_u, (hl - u) * inv_u
-        tv1, tv2 = (-hw - v) * inv_v, (hw - v) * inv_v
+    for (ax, ay), (lo_u, hi_u, lo_v, hi_v) in frames:
+        if (ax, ay) == (1.0, 0.0):
+            inv_u, inv_v = inv_cos, inv_sin
+        elif (ax, ay) == (0.0, 1.0):  # du = sin_a, dv = -cos_a
+            inv_u, inv_v = inv_sin, jnp.where(jnp.abs(cos_a) < _TINY, inv_cos, -inv_cos)
+        else:
+            inv_u, inv_v = _inverse(cos_a * ax + sin_a * ay), _inverse(sin_a * ax - cos_a * ay)
+        tu1, tu2 = lo_u * inv_u, hi_u * inv_u
+        tv1, tv2 = lo_v * inv_v, hi_v * inv_v
         t_near = jnp.maximum(jnp.minimum(tu1, tu2), jnp.minimum(tv1, tv2))
         t_far = jnp.minimum(jnp.maximum(tu1, tu2), jnp.maximum(tv1, tv2))
         near = jnp.maximum(t_near, 0.0)
@@ -83,7 +100,8 @@ def ray_distance(frames, cos_a, sin_a, max_range):
     return jnp.minimum(best, max_range)
 
 
-def lights(frames, x, y, theta, targets, angles_deg, aperture_deg: float) -> list:
+def lights(frames: list[tuple], x: jax.Array, y: jax.Array, theta: jax.Array, targets: list[tuple],
+           angles_deg: tuple[float, ...], aperture_deg: float) -> list[jax.Array]:
     """`fastsim.light_activated` for vectors of poses: one float32 reading (N,) per sensor axis
     (`angles_deg`), 1 where some target (tx, ty, on) of `targets` (vectors or scalars; `on` a
     bool vector or True) lies strictly inside the aperture in line of sight. `frames` are the
@@ -124,7 +142,7 @@ class BallModel:
         """The final statuses, one row per ball."""
         return len(self.env.ball_positions)
 
-    def init(self, block: int):
+    def init(self, block: int) -> dict:
         s = start_state(self.env)
         vec = lambda values: [start_vector(v, block) for v in np.asarray(values).reshape(-1)]
         return {"x": start_vector(s.pose.x, block), "y": start_vector(s.pose.y, block),
@@ -132,13 +150,13 @@ class BallModel:
                 "lights": vec(s.lights), "bx": vec(s.balls[:, 0]), "by": vec(s.balls[:, 1]),
                 "status": vec(s.status), "order": vec(s.order)}
 
-    def position(self, carry):
+    def position(self, carry: dict) -> tuple[jax.Array, jax.Array]:
         return carry["x"], carry["y"]
 
-    def final(self, carry):
+    def final(self, carry: dict) -> list[jax.Array]:
         return list(carry["status"])
 
-    def step(self, c, weights, refs):
+    def step(self, c: dict, weights: list[jax.Array], refs: dict) -> dict:
         from envs.collectball import COLLECTED, HELD, ON_FLOOR
 
         env = self.env
@@ -187,7 +205,7 @@ class BallModel:
                 "bx": bx_new, "by": by_new, "status": status, "order": order}
 
 
-def first_in_order(reach: list, order: list) -> list:
+def first_in_order(reach: list[jax.Array], order: list[jax.Array]) -> list[jax.Array]:
     """Per ball, whether it is the reachable ball of least order (the first of the code's dict
     among those within reach; the env's argmin). Orders are distinct (a dropped ball gets the
     largest plus one), so at most one is."""
@@ -196,14 +214,15 @@ def first_in_order(reach: list, order: list) -> list:
     return [r & (k == least) for r, k in zip(reach, keys)]
 
 
-def _reduce(op, values: list):
+def _reduce(op, values: list[jax.Array]) -> jax.Array:
+    """op folded over the values, left to right (an unrolled reduction over the balls)."""
     out = values[0]
     for v in values[1:]:
         out = op(out, v)
     return out
 
 
-def _any(values: list):
+def _any(values: list[jax.Array]) -> jax.Array:
     return _reduce(jnp.logical_or, values)
 
 
@@ -221,7 +240,7 @@ def collectball_rollout_pallas(env, genomes, indices: tuple[int, ...], interpret
     return outcomes(env, x, y, sampled, status)
 
 
-def outcomes(env, x, y, sampled, status) -> Rollout:
+def outcomes(env, x: jax.Array, y: jax.Array, sampled: jax.Array, status: jax.Array) -> Rollout:
     """The Rollout from the kernel's outputs (`launch`: final x, y (B,), sampled positions
     (B, K, 2), final ball statuses (6, B)), through the env's own descriptor and reward on states
     that carry what they read."""
@@ -241,7 +260,7 @@ def outcomes(env, x, y, sampled, status) -> Rollout:
     )
 
 
-def _state(env, x, y, status):
+def _state(env, x: jax.Array, y: jax.Array, status: jax.Array):
     """A CollectBall state with this position and these ball statuses (the rest zero): what
     env.descriptor and env.reward read."""
     from envs.collectball import BallState
