@@ -81,9 +81,11 @@ class ElitistEmitters(Exploitation):
     bootstrap_generations: int = setting(5, "generations of a candidate's bootstrap")
     parallel: int = setting(1, "E, emitters in lockstep: 1 is the thesis' schedule; E > 1 a faster variant that "
                                "changes it (on a GPU, filling it with seeds keeps the schedule)")
-    max_emitters: int = setting(128, "capacity of the emitter set; when full the least improving are evicted")
-    max_candidates: int = setting(256, "capacity of the candidate buffer; when full the most novel are kept")
-    reward_archive_capacity: int = setting(0, "0 = automatic: min(budget, 5000); when full the best rewards are kept")
+    # Capacities sized so that a 500k-evaluation run drops nothing (measured peaks: README, Fidelity).
+    max_emitters: int = setting(2048, "capacity of the emitter set; when full the least improving are evicted")
+    max_candidates: int = setting(1024, "capacity of the candidate buffer; when full the most novel are kept")
+    reward_archive_capacity: int = setting(0, "0 = automatic: min(budget, max(5000, budget // 25)); when full the "
+                                              "best rewards are kept")
 
     def validate(self, name: str) -> None:
         for field, lo in [("population", 1), ("offspring_per_parent", 1), ("bootstrap_generations", 3),
@@ -103,7 +105,7 @@ class ElitistEmitters(Exploitation):
 
     def resolved(self, budget: int) -> ElitistEmitters:
         """The automatic settings made explicit."""
-        return dataclasses.replace(self, reward_archive_capacity=self.reward_archive_capacity or min(budget, 5_000))
+        return dataclasses.replace(self, reward_archive_capacity=self.reward_archive_capacity or min(budget, max(5_000, budget // 25)))
 
     @property
     def bootstrap_cost(self) -> int:
@@ -118,7 +120,9 @@ class ElitistEmitters(Exploitation):
         return int(20 * search.task.genome_size / self.population + 120)
 
     def archive_additions(self, search) -> int:
-        terminations = search.budget // (self.window(search) * self.per_emitter) + self.max_emitters
+        # An emitter stops by stagnation only after more than W generations of `per_emitter`
+        # evaluations (its bootstrap's included), so few stop; + E for the batch in flight.
+        terminations = search.budget // (self.window(search) * self.per_emitter) + self.parallel
         return search.archive_policy_per_generation * terminations
 
     # -- state -------------------------------------------------------------------------------
