@@ -1,7 +1,7 @@
 # Two entry points, each creating its own virtual environment on first use:
 #   make demo   run Novelty Search on HardMaze (2 seeds, 20,000 evaluations each) on the CPU
 #   make demo-stax   a short STAX run on Curling (10,000 evaluations; about 6 minutes on 2 cores)
-#   make test   the test suite without the tests marked slow (about 12 minutes on 2 cores)
+#   make test   the test suite without the tests marked slow (about 11 minutes on 2 cores, install included)
 #   make test-slow   the slow tests: multi-seed searches, the table envs through the CLI, learned fingerprints
 #   make all-tests   make test and make test-slow
 PYTHON ?= python3
@@ -32,13 +32,19 @@ demo-stax: $(VENV)/.installed
 # The learned-space tests run in their own process: their autoencoder programs would otherwise
 # add to the memory that the rest of the suite's compiled programs keep (CI has 24 GiB).
 # The README's test command, and what CI runs (.ci/run): lint, the API docs, the tests not marked slow.
+# The tests run in TEST_WORKERS processes (pytest-xdist; a file per process at a time, so that a
+# file's shared compiled programs are built once): the suite spends most of its time compiling,
+# one core per program, so on 2 cores 2 workers take 0.69x the time of one (522 s against 760 s,
+# measured 2026-12-20). The learned-space file is split test by test. TEST_WORKERS=0: one process.
+TEST_WORKERS ?= 2
+PYTEST := $(BIN)/python -m pytest -q -n $(TEST_WORKERS)
 test: lint docs
-	$(BIN)/python -m pytest -q -m "not slow" --durations=15 --ignore=tests/test_learned.py
-	$(BIN)/python -m pytest -q -m "not slow" --durations=10 tests/test_learned.py
+	$(PYTEST) --dist loadfile -m "not slow" --durations=15 --ignore=tests/test_learned.py
+	$(PYTEST) --dist load -m "not slow" --durations=10 tests/test_learned.py
 
 test-slow: $(VENV)/.installed
-	$(BIN)/python -m pytest -q -m slow --durations=15 --ignore=tests/test_learned.py
-	$(BIN)/python -m pytest -q -m slow --durations=10 tests/test_learned.py
+	$(PYTEST) --dist loadfile -m slow --durations=15 --ignore=tests/test_learned.py
+	$(PYTEST) --dist load -m slow --durations=10 tests/test_learned.py
 
 lint: $(VENV)/.installed
 	$(BIN)/ruff check qdjax envs tests benchmarks examples docs

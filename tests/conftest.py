@@ -57,6 +57,9 @@ SLOW_TESTS = {
     "test_signature_descriptors.py::test_signature_searches_run_with_the_thesis_sizes": 33,
     "test_cli.py::test_every_algorithm_family_runs_on_every_env_through_the_cli[collectball]": 46,
     "test_search.py::test_ask_tell_equals_step_over_a_whole_run[serene]": 39,
+    # Measured on a clean 2-core machine, 2026-12-20 (SERENE through the CLI; Curling compiled twice).
+    "test_cli.py::test_reward_aware_algorithms_write_their_plots_and_summary[serene]": 19,
+    "test_table.py::test_determinism": 13,
     # Learned spaces (a clean 2-core machine, no other load): each compiles a whole learned search.
     "test_learned.py::test_public_api_jit_and_vmap_over_seeds": 129,
     "test_learned.py::test_stax_reencodes_everything_stored": 124,

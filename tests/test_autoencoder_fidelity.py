@@ -10,6 +10,7 @@ ConvTranspose2d (its weight is (in, out, kh, kw)), in_features for Linear.
 """
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 
@@ -40,8 +41,10 @@ TYPES = {ae_lib.Conv: "conv", ae_lib.Deconv: "deconv", ae_lib.Linear: "linear", 
 def calls(kind: str, x, shapes_only: bool = False):
     """Every leaf layer's call in evaluation mode, in order: (type, module, input, output), from
     one jitted forward pass (op by op, every layer would compile on its own: ~20 s per
-    autoencoder on 2 cores). `shapes_only`: traced, not run (ShapeDtypeStructs)."""
-    s = ae_lib.init_ae(kind, jax.random.key(0))
+    autoencoder on 2 cores). `shapes_only`: traced, not run (ShapeDtypeStructs), the initialisation
+    too (run op by op, it alone takes ~15 s per autoencoder)."""
+    init = lambda key: ae_lib.init_ae(kind, key)
+    s = jax.eval_shape(init, jax.random.key(0)) if shapes_only else init(jax.random.key(0))
     layers = []
 
     def record(next_fun, args, kwargs, context):
@@ -50,13 +53,13 @@ def calls(kind: str, x, shapes_only: bool = False):
             layers.append((TYPES[type(context.module)], context.module, args[0], y))
         return y
 
-    def apply(x):
+    def apply(s, x):
         layers.clear()
         with nn.intercept_methods(record):
             z, rec = ae_lib.make_module(kind).apply({"params": s.params, "batch_stats": s.batch_stats}, x, False)
         return z, rec, [(a, y) for _, _, a, y in layers]
 
-    z, rec, values = jax.eval_shape(apply, x) if shapes_only else jax.jit(apply)(x)
+    z, rec, values = jax.eval_shape(apply, s, x) if shapes_only else jax.jit(apply)(s, x)
     return s, [(t, m, a, y) for (t, m, _, _), (a, y) in zip(layers, values)], z, rec
 
 
@@ -107,11 +110,12 @@ def test_taxons_text_and_stax_keep_their_layers(frames):
     _, seq, _, _ = calls("taxons_text", frames, shapes_only=True)
     kinds = [t for t, *_ in seq]
     assert kinds == ["conv", "bn"] * 4 + ["linear"] * 5 + ["deconv", "bn"] * 3 + ["deconv"]
-    assert all("bias" in p for n, p in ae_lib.init_ae("stax", jax.random.key(0)).params.items())
+    params = jax.eval_shape(lambda key: ae_lib.init_ae("stax", key), jax.random.key(0)).params
+    assert all("bias" in p for n, p in params.items())
 
 
 def test_forward_and_training_step_under_jit(frames):
-    s = ae_lib.init_ae("taxons", jax.random.key(0))
+    s = jax.jit(lambda key: ae_lib.init_ae("taxons", key))(jax.random.key(0))
     codes, errors = jax.jit(lambda s, x: ae_lib.encode("taxons", s, x))(s, frames)
     assert codes.shape == (4, 10) and errors.shape == (4,) and bool(jnp.all(jnp.isfinite(errors)))
     step = jax.jit(lambda s, x, m: ae_lib.train_step("taxons", s, x, m))
@@ -131,10 +135,12 @@ def kaiming_uniform_bound(fan_in: int, a: float = math.sqrt(5)) -> float:
     return math.sqrt(3.0) * gain / math.sqrt(fan_in)
 
 
+@functools.cache
 def leaf_layers(kind: str, init: str, seed: int = 0):
-    """(layer type, cin, cout, kernel, bias or None) of every weighted layer, in call order."""
-    s = ae_lib.init_ae(kind, jax.random.key(seed), init)
-    _, seq, _, _ = calls(kind, jnp.zeros((2, 64, 64, 3)))
+    """(layer type, cin, cout, kernel, bias or None) of every weighted layer, in call order. The
+    initialisation is jitted, as inside a search's jitted init (op by op it takes ~15 s)."""
+    s = jax.jit(lambda key: ae_lib.init_ae(kind, key, init))(jax.random.key(seed))
+    _, seq, _, _ = calls(kind, jnp.zeros((2, 64, 64, 3)), shapes_only=True)
     flat = {tuple(str(k.key) for k in path): v for path, v in jax.tree_util.tree_leaves_with_path(s.params)}
     out = []
     for t, module, x, y in seq:
