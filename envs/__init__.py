@@ -11,10 +11,11 @@ from envs.billiard import Billiard
 from envs.collectball import CollectBall
 from envs.curling import Curling
 from envs.hardmaze import HardMaze
+from envs.mjx.ant_maze import AntMaze  # imports mujoco only when an AntMaze is built
 from envs.point2d import Point2D
 from envs.redundant_arm import RedundantArm
 
-ENVIRONMENTS = {cls.name: cls for cls in (HardMaze, Curling, Billiard, RedundantArm, CollectBall, Point2D)}
+ENVIRONMENTS = {cls.name: cls for cls in (HardMaze, Curling, Billiard, RedundantArm, CollectBall, Point2D, AntMaze)}
 
 
 def describe(cls) -> str:
@@ -86,4 +87,4 @@ def make_env(name: str, **params) -> Env:
     return cls(**params)
 
 
-__all__ = ["ENVIRONMENTS", "describe", "Billiard", "CollectBall", "Curling", "Env", "HardMaze", "Point2D", "RedundantArm", "Rollout", "evaluate", "make_env", "render_frames", "sample_indices"]
+__all__ = ["ENVIRONMENTS", "describe", "AntMaze", "Billiard", "CollectBall", "Curling", "Env", "HardMaze", "Point2D", "RedundantArm", "Rollout", "evaluate", "make_env", "render_frames", "sample_indices"]
