@@ -57,6 +57,9 @@ SLOW_TESTS = {
     "test_signature_descriptors.py::test_signature_searches_run_with_the_thesis_sizes": 33,
     "test_cli.py::test_every_algorithm_family_runs_on_every_env_through_the_cli[collectball]": 46,
     "test_search.py::test_ask_tell_equals_step_over_a_whole_run[serene]": 39,
+    # MJX compiles of the ant maze's step (cold cache, 2 cores, 2026-12-20); also marked in the file.
+    "test_ant_maze.py::test_same_genome_same_outcome_twice": 60,
+    "test_ant_maze.py::test_mjx_step_agrees_with_the_c_mujoco": 39,
     # Learned spaces (a clean 2-core machine, no other load): each compiles a whole learned search.
     "test_learned.py::test_public_api_jit_and_vmap_over_seeds": 129,
     "test_learned.py::test_stax_reencodes_everything_stored": 124,
