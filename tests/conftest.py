@@ -60,6 +60,9 @@ SLOW_TESTS = {
     # Measured on a clean 2-core machine, 2026-12-20 (SERENE through the CLI; Curling compiled twice).
     "test_cli.py::test_reward_aware_algorithms_write_their_plots_and_summary[serene]": 19,
     "test_table.py::test_determinism": 13,
+    # MJX compiles of the ant maze's step (cold cache, 2 cores, 2026-12-20); also marked in the file.
+    "test_ant_maze.py::test_same_genome_same_outcome_twice": 60,
+    "test_ant_maze.py::test_mjx_step_agrees_with_the_c_mujoco": 39,
     # Learned spaces (a clean 2-core machine, no other load): each compiles a whole learned search.
     "test_learned.py::test_public_api_jit_and_vmap_over_seeds": 129,
     "test_learned.py::test_stax_reencodes_everything_stored": 124,
