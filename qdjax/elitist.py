@@ -82,7 +82,7 @@ class ElitistEmitters(Exploitation):
     parallel: int = setting(1, "E, emitters in lockstep: 1 is the thesis' schedule; E > 1 a faster variant that "
                                "changes it (on a GPU, filling it with seeds keeps the schedule)")
     # Capacities sized so that a 500k-evaluation run drops nothing (measured peaks: README, Fidelity).
-    max_emitters: int = setting(2048, "capacity of the emitter set; when full the least improving are evicted")
+    max_emitters: int = setting(4096, "capacity of the emitter set; when full the least improving are evicted")
     max_candidates: int = setting(1024, "capacity of the candidate buffer; when full the most novel are kept")
     reward_archive_capacity: int = setting(0, "0 = automatic: min(budget, max(5000, budget // 25)); when full the "
                                               "best rewards are kept")
