@@ -33,7 +33,10 @@ from envs import fastsim
 from envs.base import Rollout
 from envs.controllers import MLPController
 
-#: The environment variable that turns the automatic choice of the fused kernel off ("0").
+#: The environment variable that turns the automatic choice of the fused kernel on, on a GPU
+#: ("1"). Off by default until a GPU run has checked the kernels' compilation, agreement and speed
+#: (`benchmarks/kernels.py`): none has run on a GPU yet, and a kernel that fails to lower there
+#: would stop every run of its env.
 ENV_SWITCH = "QDJAX_FUSED"
 #: The range of `default_block` (genomes per program; Triton tensors have power-of-two sizes).
 _MIN_BLOCK, _MAX_BLOCK = 16, 128
@@ -67,16 +70,16 @@ def supported(env) -> bool:
 
 
 def use_fused(env, fused: bool | None = None, with_render: bool = False, signature=None) -> bool:
-    """Whether `envs.base.evaluate` runs the fused kernel. `fused=None` (the default): yes on a
-    GPU backend for a supported env without render states or signature, unless the environment
-    variable QDJAX_FUSED is "0"; `fused=False`: never; `fused=True`: whenever the env is supported
+    """Whether `envs.base.evaluate` runs the fused kernel. `fused=None` (the default): on a GPU
+    backend, for a supported env without render states or signature, when the environment
+    variable QDJAX_FUSED is "1" (not yet by default: see `ENV_SWITCH`); `fused=False`: never; `fused=True`: whenever the env is supported
     and nothing else is asked for (off a GPU the kernel then runs in Pallas interpret mode, slow:
     for tests)."""
     if fused is False or with_render or signature is not None or not supported(env):
         return False
     if fused is True:
         return True
-    return jax.default_backend() == "gpu" and os.environ.get(ENV_SWITCH, "1") != "0"
+    return jax.default_backend() == "gpu" and os.environ.get(ENV_SWITCH, "0") == "1"
 
 
 def default_block(batch: int) -> int:

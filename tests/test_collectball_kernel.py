@@ -294,7 +294,10 @@ def test_evaluate_dispatches_collectball_to_its_kernel(monkeypatch):
 
 def test_evaluate_picks_the_kernel_only_where_it_applies(monkeypatch):
     ball = make_env("collectball")
-    assert kernels.supported(ball) and kernels.use_fused(ball) == (jax.default_backend() == "gpu")
+    monkeypatch.delenv(kernels.ENV_SWITCH, raising=False)
+    assert kernels.supported(ball) and not kernels.use_fused(ball)  # opt-in until checked on a GPU
+    monkeypatch.setenv(kernels.ENV_SWITCH, "1")
+    assert kernels.use_fused(ball) == (jax.default_backend() == "gpu")
     assert kernels.use_fused(ball, fused=True) and not kernels.use_fused(ball, fused=False)
     assert not kernels.use_fused(ball, fused=True, with_render=True)
     others = [make_env("collectball", **{k: v}) for k, v in (

@@ -144,6 +144,9 @@ def test_evaluate_runs_the_kernel_when_asked():
 def test_evaluate_picks_the_kernel_only_where_it_applies(monkeypatch):
     maze = make_env("hardmaze")
     on_gpu = jax.default_backend() == "gpu"
+    monkeypatch.delenv(kernels.ENV_SWITCH, raising=False)
+    assert not kernels.use_fused(maze)  # opt-in until a GPU run has checked the kernels
+    monkeypatch.setenv(kernels.ENV_SWITCH, "1")
     assert kernels.use_fused(maze) == on_gpu
     assert kernels.use_fused(maze, fused=True) and not kernels.use_fused(maze, fused=False)
     assert not kernels.use_fused(maze, fused=True, with_render=True)
