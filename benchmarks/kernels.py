@@ -33,6 +33,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from throughput import timed_output as timed  # noqa: E402  (this script's folder is on sys.path)
+
 import envs  # noqa: E402
 from envs import kernels  # noqa: E402
 from envs.base import accelerator_unroll, evaluate  # noqa: E402
@@ -40,19 +42,6 @@ from qdjax.genome import random_genomes  # noqa: E402
 from qdjax.run import device_name  # noqa: E402
 
 WORLD = 600.0  # HardMaze's and CollectBall's descriptors are positions / 600
-
-
-def timed(fn, *args, repeats: int = 5):
-    """(output, compile + first call seconds, median seconds of the following calls)."""
-    t = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t)
-    return out, first, float(np.median(times))
 
 
 def error_text(e: BaseException, limit: int = 4000) -> str:

@@ -34,17 +34,22 @@ from qdjax import config as config_lib  # noqa: E402
 from qdjax.run import Runner, device_name  # noqa: E402
 
 
-def timed(fn, *args, repeats: int = 5):
-    """(compile+first call seconds, median seconds of the following calls)."""
+def timed_output(fn, *args, repeats: int = 5):
+    """(output, compile + first call seconds, median seconds of the following calls)."""
     t = time.perf_counter()
-    jax.block_until_ready(fn(*args))
+    out = jax.block_until_ready(fn(*args))
     first = time.perf_counter() - t
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
         jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - t)
-    return first, float(np.median(times))
+    return out, first, float(np.median(times))
+
+
+def timed(fn, *args, repeats: int = 5):
+    """(compile+first call seconds, median seconds of the following calls)."""
+    return timed_output(fn, *args, repeats=repeats)[1:]
 
 
 def report(row):
