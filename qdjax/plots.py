@@ -180,8 +180,11 @@ def write_run_plots(out: Path, env, config: dict, history, archives: dict[str, l
     title = f"{config['algo']} on {config['env']}, budget {config['budget']}"
     written = []
     reward_name = "max " + getattr(env, "reward_name", "reward")
-    for name, fig in [("rewards.png", reward_figure(history.arrays, title, reward_name)),
-                      ("budget_split.png", budget_split_figure(history.arrays, config["seeds"], title))]:
+    figures = []
+    if history.arrays["max_reward"].shape[2]:  # an env without reward areas (ant, kuka_push) has neither
+        figures = [("rewards.png", reward_figure(history.arrays, title, reward_name)),
+                   ("budget_split.png", budget_split_figure(history.arrays, config["seeds"], title))]
+    for name, fig in figures:
         _save(fig, out / name)
         plt.close(fig)
         written.append(name)
