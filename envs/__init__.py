@@ -11,11 +11,13 @@ from envs.billiard import Billiard
 from envs.collectball import CollectBall
 from envs.curling import Curling
 from envs.hardmaze import HardMaze
+from envs.mjx.ant import Ant  # imports mujoco only when an Ant is built
 from envs.mjx.ant_maze import AntMaze  # imports mujoco only when an AntMaze is built
+from envs.mjx.kuka_push import KukaPush  # imports mujoco only when a KukaPush is built
 from envs.point2d import Point2D
 from envs.redundant_arm import RedundantArm
 
-ENVIRONMENTS = {cls.name: cls for cls in (HardMaze, Curling, Billiard, RedundantArm, CollectBall, Point2D, AntMaze)}
+ENVIRONMENTS = {cls.name: cls for cls in (HardMaze, Curling, Billiard, RedundantArm, CollectBall, Point2D, AntMaze, Ant, KukaPush)}
 
 
 def describe(cls) -> str:
@@ -87,4 +89,4 @@ def make_env(name: str, **params) -> Env:
     return cls(**params)
 
 
-__all__ = ["ENVIRONMENTS", "describe", "AntMaze", "Billiard", "CollectBall", "Curling", "Env", "HardMaze", "Point2D", "RedundantArm", "Rollout", "evaluate", "make_env", "render_frames", "sample_indices"]
+__all__ = ["ENVIRONMENTS", "describe", "Ant", "AntMaze", "Billiard", "CollectBall", "Curling", "Env", "HardMaze", "KukaPush", "Point2D", "RedundantArm", "Rollout", "evaluate", "make_env", "render_frames", "sample_indices"]

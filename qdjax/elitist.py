@@ -94,6 +94,11 @@ class ElitistEmitters(Exploitation):
         check_int(f"{name}.parallel", self.parallel, 1, self.max_emitters)
 
     def check(self, search) -> None:
+        env = getattr(search.task, "env", None)  # a built-in environment (EnvTask); other tasks may reward without areas
+        if env is not None and len(getattr(env, "reward_radii", ())) == 0:
+            fail("exploitation", self.kind, f"elitist emitters exploit rewards, and environment {env.name!r} has no "
+                 "reward areas (env.reward_centers is empty), so it never pays one: use an algorithm without "
+                 "exploitation (e.g. ns)")
         chunk = search.scheduler_chunk
         if chunk is None:
             fail("scheduler", search.scheduler.kind, "elitist emitters need a scheduler with a chunk_size")

@@ -62,7 +62,7 @@ def test_show_prints_the_composition_and_every_setting(capsys):
     "argv,message",
     [
         (["run", "nope", "hardmaze"], "unknown algorithm 'nope'; valid: cma_me, log_sign, me, moo_nr, ns, ns_icra, ns_multi, nt, pns, pns_icra, rns, rns_icra, rs, rs_icra, serene, sign,"),
-        (["run", "ns", "mars"], "unknown environment 'mars'; valid: antmaze, billiard, collectball, curling, hardmaze, point2d, redundant_arm"),
+        (["run", "ns", "mars"], "unknown environment 'mars'; valid: ant, antmaze, billiard, collectball, curling, hardmaze, kuka_push, point2d, redundant_arm"),
         (["run", "ns", "hardmaze", "--set", "bogus=1"], "unknown setting 'bogus'"),
         (["run", "ns", "hardmaze", "--set", "k=10"], "unknown setting 'k'; did you mean generation.k?"),
         (["run", "ns", "hardmaze", "--set", "env.gravity=1"], "unknown setting 'env.gravity'"),

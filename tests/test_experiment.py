@@ -64,7 +64,7 @@ def same_folders(a: Path, b: Path) -> list[str]:
 
 BAD_SPECS = [
     (SPEC.replace('"ns"', '"nope"'), "spec.toml: algorithms[0]: unknown algorithm 'nope'; valid: cma_me,"),
-    (SPEC.replace('"point2d"', '"mars"'), "spec.toml: envs[0]: unknown environment 'mars'; valid: antmaze, billiard,"),
+    (SPEC.replace('"point2d"', '"mars"'), "spec.toml: envs[0]: unknown environment 'mars'; valid: ant, antmaze, billiard,"),
     (SPEC.replace('"generation.population=20"', '"generation.k=abc"'),
      "spec.toml: cell ns__point2d (algorithms[0] x envs[0]): generation.k='abc' is invalid: must be an integer"),
     (SPEC.replace('envs = ["point2d"]', 'envs = [{name = "point2d", set = ["gravity=1"]}]'),

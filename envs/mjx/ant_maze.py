@@ -138,18 +138,43 @@ def maze_walls() -> Walls:
     return walls_from_segments(ends.reshape(-1, 4), WALL_HALF_WIDTH)
 
 
-@functools.lru_cache(maxsize=8)
-def _models(solver_iterations: int, ls_iterations: int):
-    """(MjModel, mjx.Model, mjx.Data at qpos0), built once per solver setting. The MJX ones use
-    the pure-JAX implementation (`impl="jax"` where this mujoco-mjx has the argument, older
-    releases have only that one)."""
-    mujoco, mjx = import_mjx(AntMaze.name)
-    mj_model = mujoco.MjModel.from_xml_string(model_xml(solver_iterations, ls_iterations))
+def build_models(xml: str, env_name: str):
+    """(MjModel, mjx.Model, mjx.Data at qpos0) of an MJCF. The MJX ones use the pure-JAX
+    implementation (`impl="jax"` where this mujoco-mjx has the argument, older releases have
+    only that one). Shared by the MJX environments."""
+    mujoco, mjx = import_mjx(env_name)
+    mj_model = mujoco.MjModel.from_xml_string(xml)
     try:
         mjx_model, data0 = mjx.put_model(mj_model, impl="jax"), mjx.make_data(mj_model, impl="jax")
     except TypeError:
         mjx_model, data0 = mjx.put_model(mj_model), mjx.make_data(mj_model)
     return mj_model, mjx_model, data0
+
+
+def physics_steps(env_name: str, mjx_model, data, n: int):
+    """`n` MJX physics steps (one env step), as one scan."""
+    _, mjx = import_mjx(env_name)
+    data, _ = jax.lax.scan(lambda d, _: (mjx.step(mjx_model, d), None), data, None, length=n)
+    return data
+
+
+def torso_yaw(qpos):
+    """The heading (rad) of a free body's quaternion qpos[3:7] (w, x, y, z)."""
+    w, x, y, z = (qpos[3 + i] for i in range(4))
+    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def mjx_summary(mj_model, data0) -> dict[str, Any]:
+    """Sizes that set the cost of a physics step: contacts (all candidate pairs, active or
+    not) and constraint rows."""
+    impl = getattr(data0, "_impl", data0)  # mujoco-mjx >= 3.3 keeps them in the implementation's data
+    return {"nq": mj_model.nq, "nv": mj_model.nv, "nu": mj_model.nu, "ncon": int(impl.ncon), "nefc": int(impl.nefc)}
+
+
+@functools.lru_cache(maxsize=8)
+def _models(solver_iterations: int, ls_iterations: int):
+    """(MjModel, mjx.Model, mjx.Data at qpos0), built once per solver setting."""
+    return build_models(model_xml(solver_iterations, ls_iterations), AntMaze.name)
 
 
 @flax.struct.dataclass
@@ -224,9 +249,8 @@ class AntMaze:
         return AntState(qpos, qvel, jnp.zeros_like(d.qvel))
 
     def step(self, state: AntState, action, t=None) -> AntState:
-        _, mjx = import_mjx(self.name)
         d = self._data0.replace(qpos=state.qpos, qvel=state.qvel, qacc_warmstart=state.qacc_warmstart, ctrl=action)
-        d, _ = jax.lax.scan(lambda d, _: (mjx.step(self.mjx_model, d), None), d, None, length=FRAME_SKIP)
+        d = physics_steps(self.name, self.mjx_model, d, FRAME_SKIP)
         return AntState(d.qpos, d.qvel, d.qacc_warmstart)
 
     def observe(self, state: AntState):
@@ -245,9 +269,7 @@ class AntMaze:
         return area_reward(self.position(state), self.reward_centers, self.reward_radii)
 
     def render_state(self, state: AntState):
-        w, x, y, z = (state.qpos[3 + i] for i in range(4))
-        yaw = jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-        return jnp.stack([state.qpos[0], state.qpos[1], yaw])
+        return jnp.stack([state.qpos[0], state.qpos[1], torso_yaw(state.qpos)])
 
     def render(self, render_state):
         """The background with the ant as a blue disk and its head (the heading) as a black one."""
@@ -261,7 +283,4 @@ class AntMaze:
     def model_summary(self) -> dict[str, Any]:
         """Sizes that set the cost of a physics step: contacts (all candidate pairs, active or
         not) and constraint rows."""
-        d = self._data0
-        impl = getattr(d, "_impl", d)  # mujoco-mjx >= 3.3 keeps them in the implementation's data
-        return {"nq": self.mj_model.nq, "nv": self.mj_model.nv, "nu": self.mj_model.nu,
-                "ncon": int(impl.ncon), "nefc": int(impl.nefc)}
+        return mjx_summary(self.mj_model, self._data0)
