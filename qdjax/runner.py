@@ -39,6 +39,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from qdjax import task as task_lib
+
 AXIS = "seeds"  # the mesh axis that the seeds lie on
 
 
@@ -232,13 +234,14 @@ class Runner:
 
             return jax.lax.scan(body, state, jnp.arange(self.chunk_steps))
 
+        options = task_lib.compiler_options(algo.task)
         if not self.sharded:
             self.mesh = self.sharding = None
-            self._init = jax.jit(seed_map(algo.init, n_seeds))
-            self._metrics = jax.jit(seed_map(algo.metrics, n_seeds))
+            self._init = jax.jit(seed_map(algo.init, n_seeds), compiler_options=options)
+            self._metrics = jax.jit(seed_map(algo.metrics, n_seeds), compiler_options=options)
             # No buffer donation: the previous state must stay valid until the next chunk's metrics
             # are in, so that an interruption at any point can checkpoint a consistent pair.
-            self._chunk = jax.jit(seed_map(chunk, n_seeds, in_axes=(0, None)))
+            self._chunk = jax.jit(seed_map(chunk, n_seeds, in_axes=(0, None)), compiler_options=options)
         else:
             self.mesh = Mesh(np.asarray(self.devices), (AXIS,))
             self.sharding = NamedSharding(self.mesh, P(AXIS))
@@ -250,7 +253,7 @@ class Runner:
                 # algorithms' code is not written for varying-axis types (a scan's carry made from
                 # constants would need a pcast), and nothing in it talks across devices.
                 local = jax.shard_map(fn, mesh=self.mesh, in_specs=in_specs, out_specs=P(AXIS), check_vma=False)
-                return jax.jit(local, in_shardings=in_shardings, out_shardings=self.sharding)
+                return jax.jit(local, in_shardings=in_shardings, out_shardings=self.sharding, compiler_options=options)
 
             self._init = on_mesh(seed_map(algo.init, per_device), P(AXIS), self.sharding)
             self._metrics = on_mesh(seed_map(algo.metrics, per_device), P(AXIS), self.sharding)

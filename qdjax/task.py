@@ -110,6 +110,13 @@ def n_areas(task) -> int:
     return int(getattr(task, "n_areas", 0))
 
 
+def compiler_options(task) -> dict | None:
+    """XLA options that the task's environment asks its programs to be compiled with (an env's
+    optional `compiler_options()`, e.g. kuka_push on a CPU), or None."""
+    env = getattr(task, "env", task)
+    return (env.compiler_options() if hasattr(env, "compiler_options") else None) or None
+
+
 def as_task(task, needs: Needs, unroll: int = 1):
     """The task a search evaluates: an environment wrapped in an EnvTask, a task told its needs
     (`with_needs`), or the task itself; checked for what the needs require."""
