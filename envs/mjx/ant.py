@@ -236,11 +236,7 @@ class Ant:
     render_robot_radius: ClassVar[float] = 0.65
 
     def __post_init__(self):
-        if int(self.episode_length) < 1:
-            raise ValueError(f"episode_length={self.episode_length}: must be >= 1")
-        for field in ("solver_iterations", "ls_iterations"):
-            if int(getattr(self, field)) < 1:
-                raise ValueError(f"Ant.{field}={getattr(self, field)}: must be >= 1")
+        am.check_episode_and_solver(self)
         if not 0 < self.hip_range_deg <= 180:
             raise ValueError(f"Ant.hip_range_deg={self.hip_range_deg}: must be in (0, 180]")
         lo, hi = self.ankle_range_deg
@@ -248,8 +244,7 @@ class Ant:
             raise ValueError(f"Ant.ankle_range_deg={self.ankle_range_deg}: need 0 <= low < high <= 180")
         models = _models(float(self.hip_range_deg), (float(lo), float(hi)), int(self.solver_iterations),
                          int(self.ls_iterations))
-        for attr, value in zip(("mj_model", "mjx_model", "_data0"), models):
-            object.__setattr__(self, attr, value)
+        am.attach_models(self, models)
         object.__setattr__(self, "_grid", render2d.pixel_centers(*self.background_bounds, y_down=False))
 
     def background_image(self, size: int = 256) -> np.ndarray:

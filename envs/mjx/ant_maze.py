@@ -151,6 +151,22 @@ def build_models(xml: str, env_name: str):
     return mj_model, mjx_model, data0
 
 
+def check_episode_and_solver(env) -> None:
+    """The settings every MJX env shares: an episode of at least one step and the constraint
+    solver's iteration limits >= 1, checked before any model is built."""
+    if int(env.episode_length) < 1:
+        raise ValueError(f"episode_length={env.episode_length}: must be >= 1")
+    for field in ("solver_iterations", "ls_iterations"):
+        if int(getattr(env, field)) < 1:
+            raise ValueError(f"{type(env).__name__}.{field}={getattr(env, field)}: must be >= 1")
+
+
+def attach_models(env, models) -> None:
+    """Set (MjModel, mjx.Model, mjx.Data) on a frozen env as `mj_model`, `mjx_model`, `_data0`."""
+    for attr, value in zip(("mj_model", "mjx_model", "_data0"), models):
+        object.__setattr__(env, attr, value)
+
+
 def physics_steps(env_name: str, mjx_model, data, n: int):
     """`n` MJX physics steps (one env step), as one scan."""
     _, mjx = import_mjx(env_name)
@@ -211,15 +227,8 @@ class AntMaze:
     render_robot_radius: ClassVar[float] = 1.2
 
     def __post_init__(self):
-        if int(self.episode_length) < 1:
-            raise ValueError(f"episode_length={self.episode_length}: must be >= 1")
-        for field in ("solver_iterations", "ls_iterations"):
-            if int(getattr(self, field)) < 1:
-                raise ValueError(f"AntMaze.{field}={getattr(self, field)}: must be >= 1")
-        mj_model, mjx_model, data0 = _models(int(self.solver_iterations), int(self.ls_iterations))
-        object.__setattr__(self, "mj_model", mj_model)
-        object.__setattr__(self, "mjx_model", mjx_model)
-        object.__setattr__(self, "_data0", data0)
+        check_episode_and_solver(self)
+        attach_models(self, _models(int(self.solver_iterations), int(self.ls_iterations)))
         object.__setattr__(self, "_background", self.background_image(64))
         lo, hi = ARENA
         object.__setattr__(self, "_grid", render2d.pixel_centers((lo, lo), (hi, hi), y_down=False))

@@ -118,7 +118,7 @@ import numpy as np
 from envs import render2d
 from envs.controllers import Genes
 from envs.mjx import import_mjx
-from envs.mjx.ant_maze import build_models
+from envs.mjx.ant_maze import attach_models, build_models, check_episode_and_solver
 
 TIMESTEP = 1.0 / 240.0
 GRAVITY = -10.0
@@ -471,15 +471,8 @@ class KukaPush:
     can_terminate: ClassVar[bool] = True
 
     def __post_init__(self):
-        if int(self.episode_length) < 1:
-            raise ValueError(f"episode_length={self.episode_length}: must be >= 1")
-        for field in ("solver_iterations", "ls_iterations"):
-            if int(getattr(self, field)) < 1:
-                raise ValueError(f"KukaPush.{field}={getattr(self, field)}: must be >= 1")
-        mj_model, mjx_model, data0 = _models(int(self.solver_iterations), int(self.ls_iterations))
-        object.__setattr__(self, "mj_model", mj_model)
-        object.__setattr__(self, "mjx_model", mjx_model)
-        object.__setattr__(self, "_data0", data0)
+        check_episode_and_solver(self)
+        attach_models(self, _models(int(self.solver_iterations), int(self.ls_iterations)))
         object.__setattr__(self, "_scene", self.scene())
         cols, rows = np.meshgrid(np.arange(64) + 0.5, np.arange(64) + 0.5)
         object.__setattr__(self, "_pixels", np.stack([cols, rows], -1).astype(np.float32))
