@@ -1,14 +1,19 @@
 """Shared fixtures: short-horizon environments and compiled functions, built once per session;
-compiled programs kept between sessions in .jax_cache/ (QDJAX_TEST_CACHE=0 turns that off)."""
+compiled programs kept between sessions in .jax_cache/ (QDJAX_TEST_CACHE=0 turns that off);
+the XLA flags of tests/xla_flags.py (no LLVM optimisation: the suite is compile-bound)."""
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
-import jax
-import pytest
+import xla_flags  # noqa: I001 (before jax starts its backend)
 
-import envs
+xla_flags.apply()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+import envs  # noqa: E402
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 

@@ -2,11 +2,13 @@
 toy Point2D task (two seeds under vmap), so that a refactoring can prove it changed no result.
 
 `python tests/fingerprints.py` writes tests/data/fingerprints.npz; tests/test_fingerprints.py
-reruns the same runs and compares. Regenerate only when a change is meant to alter results,
+reruns the same runs (`--out PATH NAME ...`, in a child process) and compares. Both compile with
+XLA's default flags, which users get, not the test session's (tests/xla_flags.py). Regenerate only when a change is meant to alter results,
 and say which algorithms changed and why in the commit.
 """
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
 
@@ -65,11 +67,15 @@ def fingerprint(name: str) -> dict[str, np.ndarray]:
 
 
 if __name__ == "__main__":
-    names = sys.argv[1:] or sorted(RUNS)
-    data = dict(np.load(OUT)) if OUT.exists() else {}
+    parser = argparse.ArgumentParser(description="Record the fingerprints of the named algorithms (all by default).")
+    parser.add_argument("names", nargs="*", choices=[[], *sorted(RUNS)], metavar="NAME")
+    parser.add_argument("--out", type=Path, default=OUT, help="the npz to update (default: the recorded one)")
+    args = parser.parse_args()
+    out, names = args.out, args.names or sorted(RUNS)
+    data = dict(np.load(out)) if out.exists() else {}
     for name in names:
         data = {k: v for k, v in data.items() if not k.startswith(f"{name}/")}
         data.update(fingerprint(name))
-        OUT.parent.mkdir(exist_ok=True)
-        np.savez_compressed(OUT, **data)  # after each entry: a long regeneration keeps what it did
+        out.parent.mkdir(exist_ok=True)
+        np.savez_compressed(out, **data)  # after each entry: a long regeneration keeps what it did
         print(name, "done", flush=True)
