@@ -2,8 +2,9 @@
 
 The suite spends most of its time compiling small programs that then run for milliseconds, so
 the tests ask LLVM for no optimisation (`--xla_backend_optimization_level=0`): on the 2-core
-machine the main suite took 432 s instead of 615 s from a cold cache (2026-12-20), and every
-test passed either way except CMA-ME's fingerprint, whose covariance updates amplify the last
+machine the main suite took 432 s instead of 615 s from a cold cache (2026-12-20; 461 s with
+the fingerprints below, and a fresh clone's whole `.ci/run` 9 min 44 s), and every test passed
+either way except CMA-ME's fingerprint, whose covariance updates amplify the last
 bit of a reordered sum (as do the learned spaces' fingerprints, slow tests): the fingerprints
 are made in a child process with `default_env()`. Other child processes (the CLI tests) inherit
 the flags through the environment. QDJAX_TEST_OPT=1 keeps XLA's default optimisation throughout.
