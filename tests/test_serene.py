@@ -136,7 +136,7 @@ def test_emitters_climb_to_the_centre_of_a_reward_area(point):
 @pytest.mark.slow
 def test_serene_on_curling_exploits_without_losing_exploration():
     """Curling, 4 seeds, 12,000 evaluations. SERENE spends a large share of its budget on the
-    reward areas (over the seeds); at equal exploration evaluations it covers the table like NS, and in every area
+    reward areas; at equal exploration evaluations it covers the table like NS, and in every area
     that it reached in all seeds its emitters make the best reward higher than NS's. (An area that
     some seeds find only late is left out: whether NS happens to land closer to its centre is
     chance at this small budget; the thesis' curves are at 500,000.)"""
@@ -145,10 +145,8 @@ def test_serene_on_curling_exploits_without_losing_exploration():
     _, hs, _ = run_search(qdjax.make("serene", env, budget=12000, exploitation={"parallel": 4}), seeds)
     explored = int(hs.final("explore_evaluations").min())
     _, hn, _ = run_search(qdjax.make("ns", env, budget=100 + (explored - 100) // 200 * 200), seeds)
-    # The share over the seeds: a seed that finds its first area late spends less (seed 1 spent
-    # 0.21 when compiled without LLVM optimisation, which moves Curling's chaotic paths).
     share = hs.final("exploit_assigned").sum(1) / 12000
-    assert share.mean() > 0.25, share
+    assert share.min() > 0.25, share
     assert hs.final("coverage").mean() > hn.final("coverage").mean() - 5.0
     best_serene, best_ns = hs.final("max_reward"), hn.final("max_reward")  # (seeds, areas)
     reached = (best_serene > 0).all(0)
