@@ -42,9 +42,12 @@ test: lint docs
 	$(PYTEST) --dist loadfile -m "not slow" --durations=15 --ignore=tests/test_learned.py
 	$(PYTEST) --dist load -m "not slow" --durations=10 tests/test_learned.py
 
+# The slow tests compile with XLA's default optimisation (QDJAX_TEST_OPT=1, tests/xla_flags.py):
+# they are not compile-bound, and SERENE-on-Curling's comparisons at 12,000 evaluations and 4 seeds
+# did not hold without it (Curling's chaotic paths move with the compiler's reordered sums).
 test-slow: $(VENV)/.installed
-	$(PYTEST) --dist loadfile -m slow --durations=15 --ignore=tests/test_learned.py
-	$(PYTEST) --dist load -m slow --durations=10 tests/test_learned.py
+	QDJAX_TEST_OPT=1 $(PYTEST) --dist loadfile -m slow --durations=15 --ignore=tests/test_learned.py
+	QDJAX_TEST_OPT=1 $(PYTEST) --dist load -m slow --durations=10 tests/test_learned.py
 
 lint: $(VENV)/.installed
 	$(BIN)/ruff check qdjax envs tests benchmarks examples docs

@@ -7,7 +7,9 @@ the fingerprints below, and a fresh clone's whole `.ci/run` 9 min 44 s), and eve
 either way except CMA-ME's fingerprint, whose covariance updates amplify the last
 bit of a reordered sum (as do the learned spaces' fingerprints, slow tests): the fingerprints
 are made in a child process with `default_env()`. Other child processes (the CLI tests) inherit
-the flags through the environment. QDJAX_TEST_OPT=1 keeps XLA's default optimisation throughout.
+the flags through the environment. QDJAX_TEST_OPT=1 keeps XLA's default optimisation throughout;
+`make test-slow` sets it, since under these flags SERENE-on-Curling's 4-seed comparisons at 12,000
+evaluations failed (SERENE's best reward below NS's in an area; one seed's exploitation share 0.21).
 """
 from __future__ import annotations
 
