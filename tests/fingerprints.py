@@ -3,8 +3,9 @@ toy Point2D task (two seeds under vmap), so that a refactoring can prove it chan
 
 `python tests/fingerprints.py` writes tests/data/fingerprints.npz; tests/test_fingerprints.py
 reruns the same runs (`--out PATH NAME ...`, in a child process) and compares. Both compile with
-XLA's default flags, which users get, not the test session's (tests/xla_flags.py). Regenerate only when a change is meant to alter results,
-and say which algorithms changed and why in the commit.
+XLA's default flags, which users get, not the test session's (tests/xla_flags.py). Regenerate
+only when a change is meant to alter results, and say which algorithms changed and why in the
+commit.
 """
 from __future__ import annotations
 
@@ -68,9 +69,11 @@ def fingerprint(name: str) -> dict[str, np.ndarray]:
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description="Record the fingerprints of the named algorithms (all by default).")
-    parser.add_argument("names", nargs="*", choices=[[], *sorted(RUNS)], metavar="NAME")
+    parser.add_argument("names", nargs="*", metavar="NAME", help=f"one of: {', '.join(sorted(RUNS))}")
     parser.add_argument("--out", type=Path, default=OUT, help="the npz to update (default: the recorded one)")
     args = parser.parse_args()
+    if unknown := sorted(set(args.names) - set(RUNS)):
+        parser.error(f"unknown algorithm(s) {unknown}; known: {sorted(RUNS)}")
     out, names = args.out, args.names or sorted(RUNS)
     data = dict(np.load(out)) if out.exists() else {}
     for name in names:

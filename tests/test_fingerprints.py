@@ -8,7 +8,6 @@ without LLVM optimisation (tests/xla_flags.py), which reorders a few float sums,
 the learned spaces amplify that last bit; a fingerprint must be what a user's run gives."""
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -57,6 +56,9 @@ def test_fingerprint_unchanged(recorded, now, name):
 
 
 def test_the_child_compiles_with_xla_defaults():
-    # The session's flags must not reach the child, or the fingerprints above would be O0 ones.
-    env = xla_flags.default_env()
-    assert xla_flags.FLAGS not in env.get("XLA_FLAGS", "") and xla_flags.FLAGS in os.environ.get("XLA_FLAGS", "")
+    # The session's flags must not reach the child, or the fingerprints above would be O0 ones;
+    # a user's own flags do. (An explicit environment: the session may run with QDJAX_TEST_OPT=1.)
+    session = {"XLA_FLAGS": f"--xla_cpu_enable_fast_math=false {xla_flags.FLAGS}", "HOME": "/h"}
+    env = xla_flags.default_env(session)
+    assert env == {"XLA_FLAGS": "--xla_cpu_enable_fast_math=false", "HOME": "/h"}
+    assert "XLA_FLAGS" not in xla_flags.default_env({"XLA_FLAGS": xla_flags.FLAGS})

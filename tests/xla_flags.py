@@ -27,9 +27,10 @@ def apply() -> None:
         os.environ["XLA_FLAGS"] = f"{current} {FLAGS}".strip()
 
 
-def default_env() -> dict[str, str]:
-    """This process's environment without FLAGS: a child that compiles as a user's run does."""
-    env = dict(os.environ)
+def default_env(environ: dict[str, str] | None = None) -> dict[str, str]:
+    """An environment (this process's by default) without FLAGS: a child that compiles as a
+    user's run does."""
+    env = dict(os.environ if environ is None else environ)
     rest = env.get("XLA_FLAGS", "").replace(FLAGS, "").strip()
     env.pop("XLA_FLAGS", None)
     if rest:
