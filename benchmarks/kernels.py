@@ -1,12 +1,13 @@
-"""The fused rollouts (envs/kernels.py: HardMaze, CollectBall) against the jnp rollout, on the current backend.
+"""The fused rollouts (envs/kernels*.py: HardMaze, CollectBall, Curling) against the jnp rollout, on the current backend.
 
-Default mode, `time`: for each env of --envs (default hardmaze,collectball) and each batch, the
-median of --repeats calls (after compiling) of the jnp rollout (unroll = the env's
-accelerator_unroll on an accelerator, 1 on the CPU) and of the fused Pallas kernel; their agreement: the fraction of final positions within 1 world unit over the
-whole episode (chaos makes long trajectories drift apart under different float rounding), and
-the largest position difference (final and sampled, world units) and the fraction of equal
-rewards and areas over a short episode (rewards: CollectBall's balls collected); then a sweep of
-the kernel's block and num_warps at the first batch. A kernel that fails to lower or
+Default mode, `time`: for each env of --envs (default hardmaze,collectball,curling) and each
+batch, the median of --repeats calls (after compiling) of the jnp rollout (unroll = the env's
+accelerator_unroll on an accelerator, 1 on the CPU) and of the fused Pallas kernel; their
+agreement: the fraction of final positions within 1 world unit (Curling: 0.01 of its 3-unit
+table) over the whole episode (chaos makes long trajectories drift apart under different float
+rounding), and the largest position difference (final and sampled, world units) and the
+fraction of equal rewards and areas over a short episode (rewards: CollectBall's balls
+collected); then a sweep of the kernel's block and num_warps at the first batch. A kernel that fails to lower or
 run is recorded (its error message) and the script goes on. Mode `count`: kernels per time step
 of the jnp rollout of several envs, counted in the compiled HLO (the ops of the innermost while
 body: fusions, custom calls and the rest, divided by the unroll). JSON goes to --out, rewritten
@@ -41,7 +42,10 @@ from envs.base import accelerator_unroll, evaluate  # noqa: E402
 from qdjax.genome import random_genomes  # noqa: E402
 from qdjax.run import device_name  # noqa: E402
 
-WORLD = 600.0  # HardMaze's and CollectBall's descriptors are positions / 600
+#: Per env, world units per descriptor unit (HardMaze's and CollectBall's descriptors are
+#: positions / 600; Curling's is the ball's position) and the final distance that counts as agreeing.
+UNITS = {"hardmaze": 600.0, "collectball": 600.0}
+AGREE = {"curling": 0.01}
 
 
 def error_text(e: BaseException, limit: int = 4000) -> str:
@@ -85,7 +89,7 @@ def fused_fn(env, indices, interpret: bool, **kw):
 def time_mode(a):
     out = Path(a.out or Path(__file__).parent / "results" / f"kernels_{jax.default_backend()}.json")
     w = Writer(out, header("time", a))
-    for name in (a.envs or "hardmaze,collectball").split(","):
+    for name in (a.envs or "hardmaze,collectball,curling").split(","):
         try:
             time_env(a, w, name)
         except Exception as e:  # noqa: BLE001 - one env's failure (e.g. unsupported) does not stop the others
@@ -98,6 +102,7 @@ def time_env(a, w: Writer, name: str):
     short = envs.make_env(name, episode_length=a.short_length)
     if not kernels.supported(env):
         raise ValueError(f"{name}: no fused kernel for {env!r}")
+    world = UNITS.get(name, 1.0)
     on_accelerator = jax.default_backend() != "cpu"
     unroll = accelerator_unroll(env) if on_accelerator else 1
     final = (env.episode_length - 1,)
@@ -112,9 +117,9 @@ def time_env(a, w: Writer, name: str):
                "block": kernels.default_block(b)}
         try:
             got, first, dt = timed(fused_fn(env, final, a.interpret), genomes, repeats=a.repeats)
-            d = np.linalg.norm((np.asarray(got.descriptor) - np.asarray(ref.descriptor)) * WORLD, axis=-1)
+            d = np.linalg.norm((np.asarray(got.descriptor) - np.asarray(ref.descriptor)) * world, axis=-1)
             row.update(fused_ms=dt * 1e3, fused_compile_s=first - dt, fused_us_per_step=dt * 1e6 / env.episode_length,
-                       speedup=row["jnp_ms"] / (dt * 1e3), final_within_1=float((d <= 1.0).mean()),
+                       speedup=row["jnp_ms"] / (dt * 1e3), final_within=float((d <= AGREE.get(name, 1.0)).mean()),
                        final_median_diff=float(np.median(d)), reward_mean_jnp=float(np.mean(ref.reward)),
                        reward_mean_fused=float(np.mean(got.reward)),
                        reward_equal=float((np.asarray(got.reward) == np.asarray(ref.reward)).mean()))
@@ -122,9 +127,9 @@ def time_env(a, w: Writer, name: str):
             s_ref = jax.jit(lambda g: evaluate(short, g, indices=short_indices, fused=False))(genomes)
             s_got = fused_fn(short, short_indices, a.interpret)(genomes)
             row.update(short_length=a.short_length,
-                       short_max_abs_diff=float(np.abs(np.asarray(s_got.points) - np.asarray(s_ref.points)).max() * WORLD),
+                       short_max_abs_diff=float(np.abs(np.asarray(s_got.points) - np.asarray(s_ref.points)).max() * world),
                        short_final_max_abs_diff=float(
-                           np.abs(np.asarray(s_got.descriptor) - np.asarray(s_ref.descriptor)).max() * WORLD),
+                           np.abs(np.asarray(s_got.descriptor) - np.asarray(s_ref.descriptor)).max() * world),
                        short_reward_equal=float((np.asarray(s_got.reward) == np.asarray(s_ref.reward)).mean()),
                        short_area_equal=float((np.asarray(s_got.area) == np.asarray(s_ref.area)).mean()))
         except Exception as e:  # noqa: BLE001 - a failed lowering is a result: record it and go on
@@ -261,13 +266,13 @@ def main(argv=None):
     p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/kernels_<platform>.json)")
     p.add_argument("--batches", default="200,3000,32768", help="time: comma-separated batch sizes")
     p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--episode-length", type=int, default=0, help="time: the envs' horizon (0: each env's, 2000)")
+    p.add_argument("--episode-length", type=int, default=0, help="time: the envs' horizon (0: each env's own)")
     p.add_argument("--short-length", type=int, default=100, help="time: the short episode of the max-diff check")
     p.add_argument("--interpret", action="store_true", help="time: Pallas interpret mode (any backend; slow)")
     p.add_argument("--no-sweep", dest="sweep", action="store_false", help="time: skip the block/num_warps sweep")
     p.add_argument("--budget-s", type=float, default=240.0, help="time: per env, the sweep starts no config after this")
     p.add_argument("--envs", default=None, help="comma-separated env names (time: those with a fused kernel, default "
-                   "hardmaze,collectball; count: default hardmaze,curling,collectball,redundant_arm)")
+                   "hardmaze,collectball,curling; count: default hardmaze,curling,collectball,redundant_arm)")
     p.add_argument("--batch", type=int, default=200, help="count: batch size")
     a = p.parse_args(argv)
     print(f"{a.mode}: {device_name()}, jax {jax.__version__}", flush=True)

@@ -220,7 +220,7 @@ def evaluate(env: Env, genomes, n_samples: int = 1, with_render: bool = False, u
     """Roll out a batch of genomes (B, genome_size) in one call; jit it or call it inside a jitted step.
 
     `fused` picks the fused Pallas rollout (`envs.kernels`): None (default) uses it on a GPU for
-    the default HardMaze or CollectBall without render states or signature when QDJAX_FUSED=1; False never;
+    the default HardMaze, CollectBall or Curling without a signature when QDJAX_FUSED=1; False never;
     True whenever the env is supported (interpreted, slowly, off a GPU). Either way the result
     is the same Rollout, to float rounding."""
     chex.assert_rank(genomes, 2)  # checked while tracing: a wrong shape names itself, not a scan error
@@ -230,7 +230,8 @@ def evaluate(env: Env, genomes, n_samples: int = 1, with_render: bool = False, u
     if kernels.use_fused(env, fused, with_render, signature):
         if indices is None:
             indices = sample_indices(env.episode_length, n_samples, rounding)
-        return kernels.fused_rollout(env, genomes, indices, interpret=jax.default_backend() != "gpu")
+        return kernels.fused_rollout(env, genomes, indices, with_render=with_render,
+                                     interpret=jax.default_backend() != "gpu")
     return jax.vmap(lambda g: rollout(env, g, n_samples, with_render, unroll, rounding, indices, signature))(genomes)
 
 

@@ -1,4 +1,4 @@
-"""Fused rollout kernels: a fastsim env's whole episode in one Pallas call (issue #16).
+"""Fused rollout kernels: an env's whole episode in one Pallas call (issue #16).
 
 This module owns the fused rollouts' shared machinery, the HardMaze kernel and the rule that
 picks a kernel. On a GPU the jnp rollout (`envs.base.rollout`, a scan over `env.step`) launches
@@ -6,16 +6,16 @@ several small kernels per time step, so at small batches it is launch-bound; a f
 instead runs every step of the episode (controller, lasers, bumpers, collision, movement, the K
 sampled positions) for a block of genomes inside one Pallas program written for the Triton
 backend: a grid over blocks of genomes, per-robot state as [block] vectors, a `fori_loop` over
-time steps, the weights loaded once before it, and the pixel world's tables
-(`envs.fastsim.PixelWorld`) read by integer index arrays from flat int32 refs. `launch` runs any
-env's `Model` (its start state, step and final outputs) that way; `contacts`, `lasers` and `mlp`
-are the senses and the controller every model shares. They follow fastsim's formulas (calling
-`fastsim.drive` itself and mirroring `pixel_contacts` and `pixel_lasers` step for step, in
-float32), so the kernels agree with the jnp path to float rounding; the jnp rollout stays the
-reference and the CPU path. Only the default world models are fused: HardMaze with
-collision="pixel", lasers="pixel" and an `MLPController` ("serene") here, the default CollectBall
-in `envs.kernels_collectball`; `evaluate` falls back to the jnp rollout for anything else
-(`use_fused`).
+time steps, the weights loaded once before it, and a model's tables (for the mazes, the pixel
+world's, `envs.fastsim.PixelWorld`) read by integer index arrays from flat int32 refs. `launch`
+runs any env's `Model` (its start state, step and final outputs) that way; `contacts`, `lasers`
+and `mlp` are the senses and the controller the models share. They follow fastsim's formulas
+(calling `fastsim.drive` itself and mirroring `pixel_contacts` and `pixel_lasers` step for step,
+in float32), so the kernels agree with the jnp path to float rounding; the jnp rollout stays the
+reference and the CPU path. Only the default models are fused: HardMaze with collision="pixel",
+lasers="pixel" and an `MLPController` ("serene") here, the default CollectBall in
+`envs.kernels_collectball`, Curling on the kinematic arm in `envs.kernels_table`; `evaluate`
+falls back to the jnp rollout for anything else (`use_fused`).
 """
 from __future__ import annotations
 
@@ -62,20 +62,21 @@ def _supported_maze(env) -> bool:
 
 def supported(env) -> bool:
     """Whether a fused kernel implements `env`: a HardMaze with the default pixel world model and
-    a `MLPController` (`hardmaze_rollout_pallas`), or a CollectBall with all its default settings
-    (`envs.kernels_collectball.collectball_rollout_pallas`)."""
-    from envs import kernels_collectball
+    a `MLPController` (`hardmaze_rollout_pallas`), a CollectBall with all its default settings
+    (`envs.kernels_collectball.collectball_rollout_pallas`), or a Curling on the kinematic arm
+    (`envs.kernels_table.curling_rollout_pallas`)."""
+    from envs import kernels_collectball, kernels_table
 
-    return _supported_maze(env) or kernels_collectball.supported(env)
+    return _supported_maze(env) or kernels_collectball.supported(env) or kernels_table.supported(env)
 
 
 def use_fused(env, fused: bool | None = None, with_render: bool = False, signature=None) -> bool:
     """Whether `envs.base.evaluate` runs the fused kernel. `fused=None` (the default): on a GPU
-    backend, for a supported env without render states or signature, when the environment
-    variable QDJAX_FUSED is "1" (not yet by default: see `ENV_SWITCH`); `fused=False`: never; `fused=True`: whenever the env is supported
-    and nothing else is asked for (off a GPU the kernel then runs in Pallas interpret mode, slow:
-    for tests)."""
-    if fused is False or with_render or signature is not None or not supported(env):
+    backend, for a supported env without a signature, when the environment variable QDJAX_FUSED
+    is "1" (not yet by default: see `ENV_SWITCH`); `fused=False`: never; `fused=True`: whenever
+    the env is supported and no signature is asked for (off a GPU the kernel then runs in Pallas
+    interpret mode, slow: for tests). Render states (`with_render`) come out of every kernel."""
+    if fused is False or signature is not None or not supported(env):
         return False
     if fused is True:
         return True
@@ -114,6 +115,11 @@ class Tables:
     line: np.ndarray
     n_checks: int
     line_len: int
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The tables by the names the models' steps read them (`launch` passes them as refs)."""
+        return {"obstacle": self.obstacle, "disk_mask": self.disk_mask, "index": self.index, "checks": self.checks,
+                "line": self.line}
 
     @staticmethod
     @functools.lru_cache(maxsize=8)  # PixelWorld hashes by identity: one build per env
@@ -220,19 +226,27 @@ def mlp(controller: MLPController, weights, obs):
 
 
 class Model(Protocol):
-    """What one env's fused episode supplies to `launch`: its env (for `env.controller`,
-    `env.pixels`, `env.episode_length`), `final_rows` (how many int32 [block] vectors `final`
-    returns: written out once at the end), and the per-robot state as a pytree of [block]
-    vectors, the pose first."""
+    """What one env's fused episode supplies to `launch`: its env (for `env.controller` and
+    `env.episode_length`), `final_rows` (how many int32 [block] vectors `final` returns: written
+    out once at the end), the flat tables its step reads (`arrays`: name -> int32 or float32
+    numpy array of power-of-two length, passed whole to every program and handed to `step` as
+    refs of the same names), and the per-robot state as a pytree of [block] vectors. `step`
+    also gets the time step t (an int32 scalar). `record` is what a sample step stores: float32
+    [block] vectors, the position (`position`) first, then whatever else the rollout asked for
+    (the values its render states are made of)."""
 
     env: Any
     final_rows: int
 
+    def arrays(self) -> dict[str, np.ndarray]: ...
+
     def init(self, block: int) -> Any: ...
 
-    def step(self, carry: Any, weights: list, refs: dict) -> Any: ...
+    def step(self, carry: Any, weights: list, refs: dict, t: jax.Array) -> Any: ...
 
     def position(self, carry: Any) -> tuple[jax.Array, jax.Array]: ...
+
+    def record(self, carry: Any) -> list[jax.Array]: ...
 
     def final(self, carry: Any) -> list[jax.Array]: ...
 
@@ -251,26 +265,26 @@ def start_state(env):
         return jax.tree.map(np.asarray, jax.jit(env.reset)())
 
 
-def _rollout_kernel(genome_ref, slot_ref, obstacle_ref, mask_ref, index_ref, checks_ref, line_ref,
-                    x_out, y_out, points_out, *final_out, model: Model, block: int, batch_pad: int):
+def _rollout_kernel(genome_ref, slot_ref, *refs, names: tuple[str, ...], model: Model, block: int,
+                    batch_pad: int):
     """One program: the whole episode of `block` genomes. genome_ref (genes_pad, block) is this
     block's genomes gene-major; slot_ref (T_pad,) the sample slot of each step (the trash slot K
-    where nothing is sampled); the rest are the whole flat tables. Writes the final x, y
-    (block,), at each step x and y into points_out[(slot * 2 + c) * batch_pad + genome], and at
-    the end the model's `final` rows into final_out[row * batch_pad + genome]."""
+    where nothing is sampled); then the model's whole flat tables (`names`) and the outputs.
+    Writes the final x, y (block,), at each step the model's R `record` values into
+    points_out[(slot * R + c) * batch_pad + genome], and at the end the model's `final` rows into
+    final_out[row * batch_pad + genome]."""
     from jax.experimental import pallas as pl
 
-    refs = {"obstacle": obstacle_ref, "disk_mask": mask_ref, "index": index_ref, "checks": checks_ref,
-            "line": line_ref}
+    tables, (x_out, y_out, points_out, *final_out) = dict(zip(names, refs)), refs[len(names):]
     weights = [genome_ref[k, :] for k in range(model.env.controller.genome_size)]  # once, before the loop
     lane = pl.program_id(0) * block + jax.lax.broadcasted_iota(jnp.int32, (block,), 0)
 
     def step(t, carry):
-        carry = model.step(carry, weights, refs)
-        x, y = model.position(carry)
+        carry = model.step(carry, weights, tables, t)
+        values = model.record(carry)
         slot = slot_ref[t]
-        points_out[(slot * 2) * batch_pad + lane] = x
-        points_out[(slot * 2 + 1) * batch_pad + lane] = y
+        for c, value in enumerate(values):
+            points_out[(slot * len(values) + c) * batch_pad + lane] = value
         return carry
 
     carry = jax.lax.fori_loop(0, int(model.env.episode_length), step, model.init(block))
@@ -284,8 +298,8 @@ def _rollout_kernel(genome_ref, slot_ref, obstacle_ref, mask_ref, index_ref, che
 def launch(model: Model, genomes, indices: tuple[int, ...], name: str, interpret: bool = False,
            block: int | None = None, num_warps: int | None = None, debug: bool = False):
     """Runs `model`'s episode for a batch of genomes (B, genome_size) in one Pallas call.
-    Returns (x (B,), y (B,), the positions at the sample steps `indices` (B, K, 2), the model's
-    final int32 rows (rows, B) or None). `block` genomes per program (a power of two; default
+    Returns (x (B,), y (B,), the model's `record` at the sample steps `indices` (B, K, R), the
+    model's final int32 rows (rows, B) or None). `block` genomes per program (a power of two; default
     `default_block(B)`); `interpret` runs Pallas' interpreter (any backend, slow); `num_warps`
     is passed to Triton; `debug` prints the kernel's jaxpr and Triton module while lowering."""
     from jax.experimental import pallas as pl
@@ -313,10 +327,11 @@ def launch(model: Model, genomes, indices: tuple[int, ...], name: str, interpret
     n_slots = len(unique)
     slots = np.full(_pow2(steps_total), n_slots, np.int32)
     slots[unique] = np.arange(n_slots, dtype=np.int32)
-    points_size = _pow2((n_slots + 1) * 2 * batch_pad)
+    n_record = len(model.record(model.init(1)))
+    points_size = _pow2((n_slots + 1) * n_record * batch_pad)
 
-    tables = Tables.of(env.pixels)
-    table_arrays = [slots, tables.obstacle, tables.disk_mask, tables.index, tables.checks, tables.line]
+    arrays = model.arrays()
+    table_arrays = [slots, *arrays.values()]
     whole = lambda shape: pl.BlockSpec(shape, lambda i: (0,))
     lanes = pl.BlockSpec((block,), lambda i: (i,))
     out_specs = [lanes, lanes, whole((points_size,))]
@@ -327,7 +342,7 @@ def launch(model: Model, genomes, indices: tuple[int, ...], name: str, interpret
         final_size = _pow2(rows * batch_pad)
         out_specs.append(whole((final_size,)))
         out_shape.append(jax.ShapeDtypeStruct((final_size,), jnp.int32))
-    kernel = lambda *refs: _rollout_kernel(*refs, model=model, block=block, batch_pad=batch_pad)
+    kernel = lambda *refs: _rollout_kernel(*refs, names=tuple(arrays), model=model, block=block, batch_pad=batch_pad)
     params = {}
     if not interpret:
         from jax.experimental.pallas import triton as plgpu
@@ -348,20 +363,21 @@ def launch(model: Model, genomes, indices: tuple[int, ...], name: str, interpret
         **params,
     )(g, *(jnp.asarray(a) for a in table_arrays))
 
-    sampled = points[: n_slots * 2 * batch_pad].reshape(n_slots, 2, batch_pad)[:, :, :batch]
+    sampled = points[: n_slots * n_record * batch_pad].reshape(n_slots, n_record, batch_pad)[:, :, :batch]
     sampled = jnp.transpose(sampled, (2, 0, 1))[:, jnp.asarray(inverse.reshape(-1))]  # (B, K, 2)
     final_rows = final[0][: rows * batch_pad].reshape(rows, batch_pad)[:, :batch] if rows else None
     return x[:batch], y[:batch], sampled, final_rows
 
 
 def fused_rollout(env, genomes, indices: tuple[int, ...], **kwargs) -> Rollout:
-    """The fused rollout of whichever supported env this is (`supported`)."""
-    from envs.collectball import CollectBall
+    """The fused rollout of whichever supported env this is (`supported`); `with_render=True`
+    also fills the Rollout's render states."""
+    from envs import kernels_collectball, kernels_table
 
-    if isinstance(env, CollectBall):
-        from envs.kernels_collectball import collectball_rollout_pallas
-
-        return collectball_rollout_pallas(env, genomes, indices, **kwargs)
+    if kernels_collectball.supported(env):
+        return kernels_collectball.collectball_rollout_pallas(env, genomes, indices, **kwargs)
+    if kernels_table.supported(env):
+        return kernels_table.curling_rollout_pallas(env, genomes, indices, **kwargs)
     return hardmaze_rollout_pallas(env, genomes, indices, **kwargs)
 
 
@@ -376,6 +392,12 @@ class MazeModel:
     env: Any
     final_rows: ClassVar[int] = 0
 
+    def arrays(self) -> dict[str, np.ndarray]:
+        return Tables.of(self.env.pixels).arrays()
+
+    def record(self, carry: tuple) -> list[jax.Array]:
+        return list(carry[:2])  # the position, which is also HardMaze's render state
+
     def init(self, block: int) -> tuple:
         start = start_state(self.env)
         return tuple(start_vector(v, block) for v in (start.pose.x, start.pose.y, start.pose.theta,
@@ -384,7 +406,7 @@ class MazeModel:
     def position(self, carry: tuple) -> tuple[jax.Array, jax.Array]:
         return carry[0], carry[1]
 
-    def step(self, carry: tuple, weights: list[jax.Array], refs: dict) -> tuple:
+    def step(self, carry: tuple, weights: list[jax.Array], refs: dict, t: jax.Array) -> tuple:
         env = self.env
         robot, world = env.robot, env.pixels
         x, y, theta = carry[:3]
@@ -399,12 +421,13 @@ class MazeModel:
         return []
 
 
-def hardmaze_rollout_pallas(env, genomes, indices: tuple[int, ...], interpret: bool = False,
-                            block: int | None = None, num_warps: int | None = None, debug: bool = False) -> Rollout:
+def hardmaze_rollout_pallas(env, genomes, indices: tuple[int, ...], with_render: bool = False,
+                            interpret: bool = False, block: int | None = None, num_warps: int | None = None,
+                            debug: bool = False) -> Rollout:
     """The fused rollout of a batch of genomes (B, genome_size) on a supported HardMaze
-    (`supported`): the Rollout `envs.base.evaluate(env, genomes, indices=indices)` returns
-    (render_states (B, K, 0), signature None), from one Pallas call (`launch`, which documents
-    the other arguments)."""
+    (`supported`): the Rollout `envs.base.evaluate(env, genomes, indices=indices,
+    with_render=with_render)` returns (signature None), from one Pallas call (`launch`, which
+    documents the other arguments)."""
     if not _supported_maze(env):
         raise ValueError(f"the fused rollout supports HardMaze(collision='pixel', lasers='pixel', "
                          f"controller_kind='serene') only, not {env!r}")
@@ -414,17 +437,24 @@ def hardmaze_rollout_pallas(env, genomes, indices: tuple[int, ...], interpret: b
     state = lambda px, py: _position_state(env, px, py)
     final = jax.vmap(state)(x, y)
     reward, area = jax.vmap(env.reward)(final)
-    points_desc = jax.vmap(jax.vmap(lambda p: env.descriptor(state(p[0], p[1]))))(sampled)
+    at_samples = jax.vmap(jax.vmap(lambda p: state(p[0], p[1])))(sampled)
     batch = x.shape[0]
     return Rollout(
         descriptor=jax.vmap(env.descriptor)(final),
         reward=reward,
         area=area,
-        points=points_desc,
-        render_states=jnp.zeros((batch, len(indices), 0), jnp.float32),
+        points=jax.vmap(jax.vmap(env.descriptor))(at_samples),
+        render_states=render_states_of(env, at_samples, with_render, batch, len(indices)),
         steps=jnp.full((batch,), int(env.episode_length), jnp.int32),
         signature=None,
     )
+
+
+def render_states_of(env, at_samples, with_render: bool, batch: int, k: int) -> jax.Array:
+    """The env's render states (B, K, R) of the sample states (batched twice), or (B, K, 0)."""
+    if not with_render:
+        return jnp.zeros((batch, k, 0), jnp.float32)
+    return jax.vmap(jax.vmap(env.render_state))(at_samples)
 
 
 def _position_state(env, x, y):

@@ -30,7 +30,7 @@ from envs import fastsim
 from envs.base import Rollout
 from envs.controllers import MLPController
 from envs.geometry import Walls
-from envs.kernels import Tables, contacts, lasers, launch, mlp, start_state, start_vector
+from envs.kernels import Tables, contacts, lasers, launch, mlp, render_states_of, start_state, start_vector
 
 _INT_MAX = int(np.iinfo(np.int32).max)
 
@@ -136,11 +136,16 @@ class BallModel:
     bumpers (2), lights (4), and per ball bx, by (float32), status and order (int32)."""
 
     env: Any
+    #: Whether a sample step also records the balls' positions and statuses (the render state).
+    with_render: bool = False
 
     @property
     def final_rows(self) -> int:
         """The final statuses, one row per ball."""
         return len(self.env.ball_positions)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return Tables.of(self.env.pixels).arrays()
 
     def init(self, block: int) -> dict:
         s = start_state(self.env)
@@ -153,10 +158,17 @@ class BallModel:
     def position(self, carry: dict) -> tuple[jax.Array, jax.Array]:
         return carry["x"], carry["y"]
 
+    def record(self, carry: dict) -> list[jax.Array]:
+        """The position; with render states also each ball's x, y, then the statuses."""
+        if not self.with_render:
+            return [carry["x"], carry["y"]]
+        balls = [v for xy in zip(carry["bx"], carry["by"]) for v in xy]
+        return [carry["x"], carry["y"], *balls, *(s.astype(jnp.float32) for s in carry["status"])]
+
     def final(self, carry: dict) -> list[jax.Array]:
         return list(carry["status"])
 
-    def step(self, c: dict, weights: list[jax.Array], refs: dict) -> dict:
+    def step(self, c: dict, weights: list[jax.Array], refs: dict, t: jax.Array) -> dict:
         from envs.collectball import COLLECTED, HELD, ON_FLOOR
 
         env = self.env
@@ -226,46 +238,52 @@ def _any(values: list[jax.Array]) -> jax.Array:
     return _reduce(jnp.logical_or, values)
 
 
-def collectball_rollout_pallas(env, genomes, indices: tuple[int, ...], interpret: bool = False,
-                               block: int | None = None, num_warps: int | None = None,
+def collectball_rollout_pallas(env, genomes, indices: tuple[int, ...], with_render: bool = False,
+                               interpret: bool = False, block: int | None = None, num_warps: int | None = None,
                                debug: bool = False) -> Rollout:
     """The fused rollout of a batch of genomes (B, 93) on a supported CollectBall (`supported`):
-    the Rollout `envs.base.evaluate(env, genomes, indices=indices)` returns (render_states
-    (B, K, 0), signature None), from one Pallas call (`envs.kernels.launch` documents the other
+    the Rollout `envs.base.evaluate(env, genomes, indices=indices, with_render=with_render)`
+    returns (signature None), from one Pallas call (`envs.kernels.launch` documents the other
     arguments)."""
     if not supported(env):
         raise ValueError(f"the fused rollout supports CollectBall with its default settings only, not {env!r}")
-    x, y, sampled, status = launch(BallModel(env), genomes, indices, "collectball_rollout", interpret=interpret,
-                                   block=block, num_warps=num_warps, debug=debug)
-    return outcomes(env, x, y, sampled, status)
+    x, y, sampled, status = launch(BallModel(env, with_render), genomes, indices, "collectball_rollout",
+                                   interpret=interpret, block=block, num_warps=num_warps, debug=debug)
+    return outcomes(env, x, y, sampled, status, with_render)
 
 
-def outcomes(env, x: jax.Array, y: jax.Array, sampled: jax.Array, status: jax.Array) -> Rollout:
-    """The Rollout from the kernel's outputs (`launch`: final x, y (B,), sampled positions
-    (B, K, 2), final ball statuses (6, B)), through the env's own descriptor and reward on states
-    that carry what they read."""
+def outcomes(env, x: jax.Array, y: jax.Array, sampled: jax.Array, status: jax.Array,
+             with_render: bool = False) -> Rollout:
+    """The Rollout from the kernel's outputs (`launch`: final x, y (B,), the sample steps'
+    records (B, K, 2), or (B, K, 20) with the balls for render states, final ball statuses
+    (6, B)), through the env's own descriptor, reward and render state on states that carry what
+    they read."""
     batch, k = sampled.shape[:2]
+    n = len(env.ball_positions)
     final = jax.vmap(lambda px, py, st: _state(env, px, py, st))(x, y, status.T)
     reward, area = jax.vmap(env.reward)(final)
-    none = jnp.zeros(len(env.ball_positions), jnp.int32)
+    none = jnp.zeros(n, jnp.int32)
     points = jax.vmap(jax.vmap(lambda p: env.descriptor(_state(env, p[0], p[1], none))))(sampled)
+    at = lambda r: _state(env, r[0], r[1], r[2 + 2 * n:].astype(jnp.int32), r[2:2 + 2 * n].reshape(n, 2))
+    render_states = render_states_of(env, jax.vmap(jax.vmap(at))(sampled) if with_render else None, with_render,
+                                     batch, k)
     return Rollout(
         descriptor=jax.vmap(env.descriptor)(final),
         reward=reward,
         area=area,
         points=points,
-        render_states=jnp.zeros((batch, k, 0), jnp.float32),
+        render_states=render_states,
         steps=jnp.full((batch,), int(env.episode_length), jnp.int32),
         signature=None,
     )
 
 
-def _state(env, x: jax.Array, y: jax.Array, status: jax.Array):
-    """A CollectBall state with this position and these ball statuses (the rest zero): what
-    env.descriptor and env.reward read."""
+def _state(env, x: jax.Array, y: jax.Array, status: jax.Array, balls: jax.Array | None = None):
+    """A CollectBall state with this position, these ball statuses and ball positions (n, 2)
+    (the rest zero): what env.descriptor, env.reward and env.render_state read."""
     from envs.collectball import BallState
 
     n, zero = len(env.ball_positions), jnp.zeros((), jnp.float32)
+    balls = jnp.zeros((n, 2), jnp.float32) if balls is None else balls
     return BallState(fastsim.Pose(x, y, zero), jnp.zeros(3, jnp.float32), jnp.zeros(2, jnp.float32),
-                     jnp.zeros(4, jnp.float32), jnp.zeros((n, 2), jnp.float32), status,
-                     jnp.arange(n, dtype=jnp.int32))
+                     jnp.zeros(4, jnp.float32), balls, status, jnp.arange(n, dtype=jnp.int32))

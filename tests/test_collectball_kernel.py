@@ -75,12 +75,13 @@ def _assert_same(ref, out):
     np.testing.assert_array_equal(np.asarray(out.area), np.asarray(ref.area))
     np.testing.assert_array_equal(np.asarray(out.steps), np.asarray(ref.steps))
     assert out.render_states.shape == ref.render_states.shape and out.signature is None
+    np.testing.assert_allclose(np.asarray(out.render_states), np.asarray(ref.render_states), atol=1e-4)
 
 
 @functools.lru_cache(maxsize=4)
-def _reference(env, indices: tuple[int, ...]):
+def _reference(env, indices: tuple[int, ...], with_render: bool = False):
     """The jitted jnp rollout (cached: the negative control reuses its compile)."""
-    return jax.jit(lambda g: evaluate(env, g, indices=indices, fused=False))
+    return jax.jit(lambda g: evaluate(env, g, indices=indices, with_render=with_render, fused=False))
 
 
 def _compare(env, genomes, indices, **kwargs):
@@ -183,12 +184,11 @@ def _reference_step(env):
 def _steps(env, s, genomes):
     """(the env's step, the kernel model's step) from states `s` under `genomes`, as dicts of
     numpy arrays shaped as `_random_states`' fields."""
-    tables = kernels.Tables.of(env.pixels)
-    refs = {k: jnp.asarray(getattr(tables, k)) for k in ("obstacle", "disk_mask", "index", "checks", "line")}
+    refs = {k: jnp.asarray(v) for k, v in kernels.Tables.of(env.pixels).arrays().items()}
 
     def model(s, g):
         carry = {k: (v if k in ("x", "y", "theta") else list(v.T)) for k, v in s.items()}
-        new = kc.BallModel(env).step(carry, list(g.T), refs)
+        new = kc.BallModel(env).step(carry, list(g.T), refs, jnp.int32(0))
         return {k: (v if k in ("x", "y", "theta") else jnp.stack(v, -1)) for k, v in new.items()}
 
     s = {k: jnp.asarray(v) for k, v in s.items()}
@@ -263,15 +263,19 @@ def test_fused_rollout_grabs_carries_collects_and_drops():
     """In PathArena over 70 steps: "toggle" hops all three path balls to the basket (reward 3),
     "on" carries the first ball to the end, "bumper" carries it into the bottom wall and drops
     it there (reward 0, area -1); a random genome beside them. The kernel's final ball statuses
-    (`launch`'s final rows) equal the jnp rollout's, and its Rollout evaluate's."""
+    (`launch`'s final rows) equal the jnp rollout's, and its Rollout evaluate's, render states
+    (the balls where they lie or ride, their statuses) included."""
     env = PathArena(episode_length=70)
     assert kernels.supported(env)
     genomes = _genomes(5, 1, [("toggle",), ("on",), ("bumper",)])
     indices = (19, 44, 69)
-    launched = jax.jit(lambda g: kernels.launch(kc.BallModel(env), g, indices, "test", interpret=True))(genomes)
-    out = kc.outcomes(env, *launched)
-    ref = _reference(env, indices)(genomes)
+    model = kc.BallModel(env, with_render=True)
+    launched = jax.jit(lambda g: kernels.launch(model, g, indices, "test", interpret=True))(genomes)
+    out = kc.outcomes(env, *launched, with_render=True)
+    ref = _reference(env, indices, True)(genomes)
     _assert_same(ref, out)
+    assert out.render_states.shape == (4, 3, 20)
+    assert len(set(np.asarray(ref.render_states)[:, :, 14:].ravel().tolist())) == 3  # every status shows
     np.testing.assert_array_equal(np.asarray(ref.reward)[1:], [3.0, 0.0, 0.0])
     np.testing.assert_array_equal(np.asarray(ref.area)[1:], [0, -1, -1])
 
@@ -289,7 +293,7 @@ def test_evaluate_dispatches_collectball_to_its_kernel(monkeypatch):
     calls = []
     monkeypatch.setattr(kc, "collectball_rollout_pallas", lambda env, g, indices, **kw: calls.append((indices, kw)))
     evaluate(SHORT, jnp.zeros((2, GENES)), n_samples=3, rounding="floor", fused=True)
-    assert calls == [((33, 66, 99), {"interpret": jax.default_backend() != "gpu"})]
+    assert calls == [((33, 66, 99), {"with_render": False, "interpret": jax.default_backend() != "gpu"})]
 
 
 def test_evaluate_picks_the_kernel_only_where_it_applies(monkeypatch):
@@ -299,7 +303,8 @@ def test_evaluate_picks_the_kernel_only_where_it_applies(monkeypatch):
     monkeypatch.setenv(kernels.ENV_SWITCH, "1")
     assert kernels.use_fused(ball) == (jax.default_backend() == "gpu")
     assert kernels.use_fused(ball, fused=True) and not kernels.use_fused(ball, fused=False)
-    assert not kernels.use_fused(ball, fused=True, with_render=True)
+    assert kernels.use_fused(ball, fused=True, with_render=True)
+    assert not kernels.use_fused(ball, fused=True, signature=object())
     others = [make_env("collectball", **{k: v}) for k, v in (
         ("light_sensors", "distance"), ("light_order", "symmetric"), ("heading_units", "degrees"),
         ("grab_rule", "nearest"), ("collision", "disk"), ("lasers", "exact"))]

@@ -47,6 +47,7 @@ def _assert_same(ref, out):
     np.testing.assert_array_equal(np.asarray(out.area), np.asarray(ref.area))
     np.testing.assert_array_equal(np.asarray(out.steps), np.asarray(ref.steps))
     assert out.render_states.shape == ref.render_states.shape and out.signature is None
+    np.testing.assert_allclose(np.asarray(out.render_states), np.asarray(ref.render_states), atol=1e-4)
 
 
 def test_senses_match_fastsim_on_random_poses():
@@ -133,12 +134,14 @@ def test_fused_rollout_under_vmap():
 
 def test_evaluate_runs_the_kernel_when_asked():
     """evaluate(..., fused=True) goes through the kernel (interpreted here) with its samples
-    from n_samples and rounding."""
+    from n_samples and rounding, and its render states (the positions) when asked."""
     env = make_env("hardmaze", episode_length=12)
     genomes = _genomes(2, 2)
-    run = lambda fused: jax.jit(lambda g: evaluate(env, g, n_samples=3, rounding="floor", fused=fused))(genomes)
+    run = lambda fused: jax.jit(lambda g: evaluate(env, g, n_samples=3, rounding="floor", with_render=True,
+                                                   fused=fused))(genomes)
     ref, out = run(False), run(True)
     _assert_same(ref, out)
+    assert out.render_states.shape == (5, 3, 2)
 
 
 def test_evaluate_picks_the_kernel_only_where_it_applies(monkeypatch):
@@ -149,9 +152,10 @@ def test_evaluate_picks_the_kernel_only_where_it_applies(monkeypatch):
     monkeypatch.setenv(kernels.ENV_SWITCH, "1")
     assert kernels.use_fused(maze) == on_gpu
     assert kernels.use_fused(maze, fused=True) and not kernels.use_fused(maze, fused=False)
-    assert not kernels.use_fused(maze, fused=True, with_render=True)
+    assert kernels.use_fused(maze, fused=True, with_render=True)
+    assert not kernels.use_fused(maze, fused=True, signature=object())
     for other in (make_env("hardmaze", collision="disk"), make_env("hardmaze", lasers="exact"),
-                  make_env("hardmaze", controller_kind="taxons"), make_env("curling")):
+                  make_env("hardmaze", controller_kind="taxons"), make_env("billiard")):
         assert not kernels.use_fused(other, fused=True)
     with pytest.raises(ValueError, match="supports HardMaze"):
         kernels.hardmaze_rollout_pallas(make_env("hardmaze", collision="disk"), jnp.zeros((2, GENES)), (0,))
