@@ -13,7 +13,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/dev
 step 100 python3 benchmarks/throughput.py --env antmaze,ant,kuka_push --batches 200,4096 --generation-steps 0 --repeats 3 --out "$OUT/throughput_mjx.json"
 step 80 python3 benchmarks/signatures.py overhead --batches 200,4096,32768 --repeats 3 --out "$OUT/sig_overhead.json"
 step 110 python3 benchmarks/scaling.py --algo ns --budget 100000 --seeds-per-device 15 --compare-vmap --no-scaling --no-progress --out "$OUT/scaling.json"
-step 130 python3 benchmarks/kernels.py --envs hardmaze,collectball,curling --batches 200,32768 --no-sweep --repeats 3 --out "$OUT/kernels.json"
+step 130 python3 benchmarks/kernels.py --envs curling,hardmaze,collectball,billiard --batches 200,32768 --no-sweep --repeats 3 --out "$OUT/kernels.json"
 step 30 python3 benchmarks/kernels.py count --batch 200 --out "$OUT/kernel_counts.json"
 step 100 python3 benchmarks/peers.py --fused --repeats 3 --out "$OUT/peers.json"
 echo done >> "$L"

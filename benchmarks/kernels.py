@@ -1,10 +1,10 @@
-"""The fused rollouts (envs/kernels*.py: HardMaze, CollectBall, Curling) against the jnp rollout, on the current backend.
+"""The fused rollouts (envs/kernels*.py: HardMaze, CollectBall, Curling, Billiard) against the jnp rollout, on the current backend.
 
-Default mode, `time`: for each env of --envs (default hardmaze,collectball,curling) and each
+Default mode, `time`: for each env of --envs (default curling,hardmaze,collectball,billiard) and each
 batch, the median of --repeats calls (after compiling) of the jnp rollout (unroll = the env's
 accelerator_unroll on an accelerator, 1 on the CPU) and of the fused Pallas kernel; their
-agreement: the fraction of final positions within 1 world unit (Curling: 0.01 of its 3-unit
-table) over the whole episode (chaos makes long trajectories drift apart under different float
+agreement: the fraction of final positions within 1 world unit (the table's: 0.01 of its 3
+units) over the whole episode (chaos makes long trajectories drift apart under different float
 rounding), and the largest position difference (final and sampled, world units) and the
 fraction of equal rewards and areas over a short episode (rewards: CollectBall's balls
 collected); then a sweep of the kernel's block and num_warps at the first batch. A kernel that fails to lower or
@@ -45,7 +45,7 @@ from qdjax.run import device_name  # noqa: E402
 #: Per env, world units per descriptor unit (HardMaze's and CollectBall's descriptors are
 #: positions / 600; Curling's is the ball's position) and the final distance that counts as agreeing.
 UNITS = {"hardmaze": 600.0, "collectball": 600.0}
-AGREE = {"curling": 0.01}
+AGREE = {"curling": 0.01, "billiard": 0.01}
 
 
 def error_text(e: BaseException, limit: int = 4000) -> str:
@@ -89,7 +89,7 @@ def fused_fn(env, indices, interpret: bool, **kw):
 def time_mode(a):
     out = Path(a.out or Path(__file__).parent / "results" / f"kernels_{jax.default_backend()}.json")
     w = Writer(out, header("time", a))
-    for name in (a.envs or "hardmaze,collectball,curling").split(","):
+    for name in (a.envs or "curling,hardmaze,collectball,billiard").split(","):
         try:
             time_env(a, w, name)
         except Exception as e:  # noqa: BLE001 - one env's failure (e.g. unsupported) does not stop the others
@@ -272,7 +272,7 @@ def main(argv=None):
     p.add_argument("--no-sweep", dest="sweep", action="store_false", help="time: skip the block/num_warps sweep")
     p.add_argument("--budget-s", type=float, default=240.0, help="time: per env, the sweep starts no config after this")
     p.add_argument("--envs", default=None, help="comma-separated env names (time: those with a fused kernel, default "
-                   "hardmaze,collectball,curling; count: default hardmaze,curling,collectball,redundant_arm)")
+                   "curling,hardmaze,collectball,billiard; count: default hardmaze,curling,collectball,redundant_arm)")
     p.add_argument("--batch", type=int, default=200, help="count: batch size")
     a = p.parse_args(argv)
     print(f"{a.mode}: {device_name()}, jax {jax.__version__}", flush=True)

@@ -220,7 +220,7 @@ def evaluate(env: Env, genomes, n_samples: int = 1, with_render: bool = False, u
     """Roll out a batch of genomes (B, genome_size) in one call; jit it or call it inside a jitted step.
 
     `fused` picks the fused Pallas rollout (`envs.kernels`): None (default) uses it on a GPU for
-    the default HardMaze, CollectBall or Curling without a signature when QDJAX_FUSED=1; False never;
+    the default HardMaze, CollectBall, Curling or Billiard without a signature when QDJAX_FUSED=1; False never;
     True whenever the env is supported (interpreted, slowly, off a GPU). Either way the result
     is the same Rollout, to float rounding."""
     chex.assert_rank(genomes, 2)  # checked while tracing: a wrong shape names itself, not a scan error

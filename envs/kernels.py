@@ -14,7 +14,7 @@ and `mlp` are the senses and the controller the models share. They follow fastsi
 in float32), so the kernels agree with the jnp path to float rounding; the jnp rollout stays the
 reference and the CPU path. Only the default models are fused: HardMaze with collision="pixel",
 lasers="pixel" and an `MLPController` ("serene") here, the default CollectBall in
-`envs.kernels_collectball`, Curling on the kinematic arm in `envs.kernels_table`; `evaluate`
+`envs.kernels_collectball`, Curling and Billiard on the kinematic arm in `envs.kernels_table`; `evaluate`
 falls back to the jnp rollout for anything else (`use_fused`).
 """
 from __future__ import annotations
@@ -63,8 +63,8 @@ def _supported_maze(env) -> bool:
 def supported(env) -> bool:
     """Whether a fused kernel implements `env`: a HardMaze with the default pixel world model and
     a `MLPController` (`hardmaze_rollout_pallas`), a CollectBall with all its default settings
-    (`envs.kernels_collectball.collectball_rollout_pallas`), or a Curling on the kinematic arm
-    (`envs.kernels_table.curling_rollout_pallas`)."""
+    (`envs.kernels_collectball.collectball_rollout_pallas`), or a Curling or Billiard on the
+    kinematic arm (`envs.kernels_table.table_rollout_pallas`)."""
     from envs import kernels_collectball, kernels_table
 
     return _supported_maze(env) or kernels_collectball.supported(env) or kernels_table.supported(env)
@@ -377,7 +377,7 @@ def fused_rollout(env, genomes, indices: tuple[int, ...], **kwargs) -> Rollout:
     if kernels_collectball.supported(env):
         return kernels_collectball.collectball_rollout_pallas(env, genomes, indices, **kwargs)
     if kernels_table.supported(env):
-        return kernels_table.curling_rollout_pallas(env, genomes, indices, **kwargs)
+        return kernels_table.table_rollout_pallas(env, genomes, indices, **kwargs)
     return hardmaze_rollout_pallas(env, genomes, indices, **kwargs)
 
 

@@ -1,4 +1,4 @@
-"""The fused Curling rollout: the table's whole episode in one Pallas call (issue #16).
+"""The fused Curling and Billiard rollouts: the table's whole episode in one Pallas call (issue #16).
 
 This module owns the table's `Model` for `envs.kernels.launch` (one Triton program per block of
 genomes, a `fori_loop` over the steps, as for HardMaze) and the vector form of the kinematic
@@ -8,11 +8,13 @@ is a [block] vector and every 2-vector a pair of them (`V`), so the step is plai
 arithmetic that Triton keeps in registers. `step` follows `envs.table._kinematic_step` operation
 for operation (the same sums in the same order, the argmax of the projection as a first-maximum
 scan), so the kernel agrees with the jnp rollout to float rounding; the jnp rollout stays the
-reference and the CPU path. Supported: a Curling (or a subclass keeping its step and senses) on
-the kinematic arm, either `link_impacts`, any wall material, link geometry and skin, and the
-6-...-2 `MLPController`, with or without render states (the ball and the joints at the sample
-steps). The dynamic arm and Billiard (an open-loop DMP and an episode that ends in a hole) fall
-back to the jnp rollout (`supported`).
+reference and the CPU path. Supported: Curling with its 6-...-2 `MLPController` and Billiard with
+either of its open-loop DMPs (`PolynomialDMP`, `TaxonsDMP`: the same sums of powers of the
+cosine of the time) and its end when the ball enters a hole (a finished episode stands still and
+stops counting steps, as `envs.base.rollout` does), each on the kinematic arm with either
+`link_impacts` and any wall material, link geometry and skin, with or without render states (the
+ball and the joints at the sample steps). The dynamic arm, other controllers and subclasses that
+change the step, senses or end fall back to the jnp rollout (`supported`).
 """
 from __future__ import annotations
 
@@ -26,21 +28,49 @@ import numpy as np
 
 from envs import table
 from envs.base import Rollout
-from envs.controllers import MLPController
+from envs.controllers import MLPController, PolynomialDMP, TaxonsDMP
 from envs.kernels import launch, mlp, render_states_of, start_state, start_vector
 
 
 def supported(env) -> bool:
-    """Whether the fused kernel implements `env`: a Curling with the kinematic arm, Curling's own
-    step and observation, no early end, and an `MLPController` from the 6 table inputs to the 2
-    joint speeds."""
+    """Whether the fused kernel implements `env`: on the kinematic arm with the table's own step
+    and observation, a Curling (no early end) with an `MLPController` from the 6 table inputs to
+    the 2 joint speeds, or a Billiard (its hole ending) with a 2-joint `PolynomialDMP` or
+    `TaxonsDMP`."""
+    from envs.billiard import Billiard
     from envs.curling import Curling
 
-    if not isinstance(env, Curling) or env.can_terminate or env.params.arm != "kinematic":
+    if not isinstance(env, Curling) or env.params.arm != "kinematic":
         return False
-    own = all(getattr(type(env), f) is getattr(Curling, f) for f in ("step", "observe", "reset", "done"))
+    if not all(getattr(type(env), f) is getattr(Curling, f) for f in ("step", "observe", "reset")):
+        return False
     ctrl = env.controller
-    return own and isinstance(ctrl, MLPController) and ctrl.layer_sizes[0] == 6 and ctrl.layer_sizes[-1] == 2
+    if isinstance(env, Billiard):
+        return (type(env).done is Billiard.done and env.can_terminate and isinstance(ctrl, (PolynomialDMP, TaxonsDMP))
+                and ctrl.n_joints == 2 and ctrl.horizon == env.episode_length)
+    return (type(env).done is Curling.done and not env.can_terminate and isinstance(ctrl, MLPController)
+            and ctrl.layer_sizes[0] == 6 and ctrl.layer_sizes[-1] == 2)
+
+
+def dmp(controller: PolynomialDMP | TaxonsDMP, weights: list, t) -> list:
+    """The DMP's joint speeds at step t (an int32 scalar) from the genome as a list of [block]
+    vectors: `PolynomialDMP.__call__` and `TaxonsDMP.__call__`, each sum of w_i x^i added from
+    i = 0 up."""
+    tn = jnp.asarray(t, jnp.float32) / controller.horizon
+    n = controller.degree + 1
+    out = []
+    for j in range(controller.n_joints):
+        if isinstance(controller, TaxonsDMP):
+            first, x = j * (n + 1), jnp.cos(tn / weights[j * (n + 1) + n])
+        else:
+            first, x = j * n, jnp.cos(tn)
+        acc = weights[first] * x ** np.float32(0.0)
+        for i in range(1, n):
+            acc = acc + weights[first + i] * x ** np.float32(i)
+        if isinstance(controller, TaxonsDMP):
+            acc = jnp.where(tn / 500.0 <= weights[-1], acc, 0.0)
+        out.append(acc)
+    return out
 
 
 class V(NamedTuple):
@@ -294,13 +324,14 @@ _FIELDS = ("bx", "by", "vx", "vy", "spin", "q0", "q1", "qd0", "qd1")
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class TableModel:
-    """Curling's episode; the carry is a dict of [block] vectors: the ball's position, velocity
-    and spin, the joint angles and speeds (`_FIELDS`)."""
+    """Curling's or Billiard's episode; the carry is a dict of [block] vectors: the ball's
+    position, velocity and spin, the joint angles and speeds (`_FIELDS`), and the steps taken
+    (int32; the one final row)."""
 
     env: Any
     #: Whether a sample step also records the joint angles (with the ball: the render state).
     with_render: bool = False
-    final_rows: ClassVar[int] = 0
+    final_rows: ClassVar[int] = 1
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {}  # the table's walls and arm are constants of the step
@@ -309,34 +340,46 @@ class TableModel:
         s = start_state(self.env)
         values = (s.ball[0], s.ball[1], s.velocity[0], s.velocity[1], s.spin, s.joints[0], s.joints[1],
                   s.joint_speeds[0], s.joint_speeds[1])
-        return {k: start_vector(v, block) for k, v in zip(_FIELDS, values)}
+        return {k: start_vector(v, block) for k, v in zip(_FIELDS, values)} | {"steps": start_vector(0, block)}
 
     def position(self, carry: dict) -> tuple[jax.Array, jax.Array]:
         return carry["bx"], carry["by"]
 
     def step(self, c: dict, weights: list[jax.Array], refs: dict, t: jax.Array) -> dict:
-        obs = [c[k] for k in ("bx", "by", "q0", "q1", "qd0", "qd1")]  # table.table_observation
-        a0, a1 = mlp(self.env.controller, weights, obs)
-        return kinematic_step(self.env.params, c, a0, a1)
+        env, ctrl = self.env, self.env.controller
+        if isinstance(ctrl, MLPController):
+            a0, a1 = mlp(ctrl, weights, [c[k] for k in ("bx", "by", "q0", "q1", "qd0", "qd1")])  # table_observation
+        else:
+            a0, a1 = dmp(ctrl, weights, t)
+        new = kinematic_step(env.params, c, a0, a1)
+        if not env.can_terminate:
+            return new | {"steps": c["steps"] + 1}
+        # Billiard.done on the state before the step: the ball's centre in a hole
+        finished = jnp.zeros(jnp.shape(c["bx"]), bool)
+        for (hx, hy), radius in zip(np.asarray(env.reward_centers).tolist(), np.asarray(env.reward_radii).tolist()):
+            dx, dy = c["bx"] - np.float32(hx), c["by"] - np.float32(hy)
+            finished = finished | (jnp.sqrt(dx * dx + dy * dy) <= np.float32(radius))
+        new = {k: jnp.where(finished, c[k], new[k]) for k in _FIELDS}
+        return new | {"steps": c["steps"] + jnp.where(finished, 0, 1)}
 
     def record(self, carry: dict) -> list[jax.Array]:
         return [carry[k] for k in (("bx", "by", "q0", "q1") if self.with_render else ("bx", "by"))]
 
     def final(self, carry: dict) -> list[jax.Array]:
-        return []
+        return [carry["steps"]]
 
 
-def curling_rollout_pallas(env, genomes, indices: tuple[int, ...], with_render: bool = False,
+def table_rollout_pallas(env, genomes, indices: tuple[int, ...], with_render: bool = False,
                            interpret: bool = False, block: int | None = None, num_warps: int | None = None,
                            debug: bool = False) -> Rollout:
-    """The fused rollout of a batch of genomes (B, genome_size) on a supported Curling
+    """The fused rollout of a batch of genomes (B, genome_size) on a supported Curling or Billiard
     (`supported`): the Rollout `envs.base.evaluate(env, genomes, indices=indices,
     with_render=with_render)` returns (signature None), from one Pallas call
     (`envs.kernels.launch` documents the other arguments)."""
     if not supported(env):
-        raise ValueError(f"the fused table rollout supports Curling with arm='kinematic' and its MLP "
-                         f"controller only, not {env!r}")
-    x, y, sampled, _ = launch(TableModel(env, with_render), genomes, indices, "curling_rollout",
+        raise ValueError(f"the fused table rollout supports Curling (its MLP controller) and Billiard (its DMPs) "
+                         f"with arm='kinematic' only, not {env!r}")
+    x, y, sampled, final_rows = launch(TableModel(env, with_render), genomes, indices, f"{env.name}_rollout",
                               interpret=interpret, block=block, num_warps=num_warps, debug=debug)
     # Outcomes through the env's own functions, on states that carry the ball (and the joints).
     state = lambda r: table.table_state(env.params, r[:2], joints=r[2:4] if r.shape[0] >= 4 else (0.0, 0.0))
@@ -350,6 +393,6 @@ def curling_rollout_pallas(env, genomes, indices: tuple[int, ...], with_render: 
         area=area,
         points=jax.vmap(jax.vmap(env.descriptor))(at_samples),
         render_states=render_states_of(env, at_samples, with_render, batch, len(indices)),
-        steps=jnp.full((batch,), int(env.episode_length), jnp.int32),
+        steps=final_rows[0],
         signature=None,
     )

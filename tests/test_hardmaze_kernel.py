@@ -155,7 +155,7 @@ def test_evaluate_picks_the_kernel_only_where_it_applies(monkeypatch):
     assert kernels.use_fused(maze, fused=True, with_render=True)
     assert not kernels.use_fused(maze, fused=True, signature=object())
     for other in (make_env("hardmaze", collision="disk"), make_env("hardmaze", lasers="exact"),
-                  make_env("hardmaze", controller_kind="taxons"), make_env("billiard")):
+                  make_env("hardmaze", controller_kind="taxons"), make_env("redundant_arm")):
         assert not kernels.use_fused(other, fused=True)
     with pytest.raises(ValueError, match="supports HardMaze"):
         kernels.hardmaze_rollout_pallas(make_env("hardmaze", collision="disk"), jnp.zeros((2, GENES)), (0,))

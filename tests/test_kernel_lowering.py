@@ -14,10 +14,13 @@ from envs import kernels, make_env
 from qdjax.genome import random_genomes
 
 
+ENVS = {"hardmaze": {}, "collectball": {}, "curling": {}, "billiard": {}, "billiard_taxons": {"controller_kind": "taxons"}}
+
+
 @pytest.mark.parametrize("with_render", [False, True], ids=["plain", "render"])
-@pytest.mark.parametrize("name", ["hardmaze", "collectball", "curling"])
+@pytest.mark.parametrize("name", list(ENVS))
 def test_kernel_lowers_to_triton_for_cuda(name, with_render):
-    env = make_env(name, episode_length=20)
+    env = make_env(name.split("_")[0], episode_length=20, **ENVS[name])
     genomes = random_genomes(jax.random.PRNGKey(0), 200, env.controller.genome_size)
     fn = jax.jit(lambda g: kernels.fused_rollout(env, g, (9, 19), with_render=with_render, interpret=False))
     text = fn.trace(genomes).lower(lowering_platforms=("cuda",)).as_text()

@@ -1,13 +1,15 @@
-"""Tests of the fused Curling rollout (envs/kernels_table.py) against the jnp rollout
-(envs.base.evaluate), the reference. The kernel's step runs on plain arrays against
+"""Tests of the fused Curling and Billiard rollouts (envs/kernels_table.py) against the jnp
+rollout (envs.base.evaluate), the reference. The kernel's step runs on plain arrays against
 `envs.table._kinematic_step` on random states (the default table and one with every other
 fidelity choice), and the whole kernel in Pallas interpret mode on the CPU over short episodes:
-random genomes, and hand-steered ones whose arm certainly strikes the ball and pushes it. Each
-comparison has a negative control."""
+random genomes, and hand-steered ones whose arm certainly strikes the ball and pushes it; on
+Billiard, both DMPs and a hole beside the ball, so that many episodes end early. Each comparison
+has a negative control."""
 from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -16,6 +18,7 @@ import pytest
 
 from envs import evaluate, kernels, make_env, table
 from envs import kernels_table as kt
+from envs.billiard import Billiard
 from qdjax.genome import random_genomes
 
 GENES = 94  # MLPController (6, 5, 5, 5, 2), one bias per layer: layer 3's at 82, layer 4's weights at 83..92
@@ -141,7 +144,7 @@ def _assert_same(ref, out):
 def _rollouts():
     genomes = _genomes(0, 60)
     ref = _reference(SHORT, SHORT_INDICES, True)(genomes)
-    out = jax.jit(lambda g: kt.curling_rollout_pallas(SHORT, g, SHORT_INDICES, with_render=True,
+    out = jax.jit(lambda g: kt.table_rollout_pallas(SHORT, g, SHORT_INDICES, with_render=True,
                                                       interpret=True))(genomes)
     return ref, out
 
@@ -170,7 +173,7 @@ def test_the_rollout_comparison_sees_a_contact_error(monkeypatch):
     monkeypatch.setattr(kt, "_contacts", no_links)
     genomes = _genomes(0, 4)[-4:]
     ref = _reference(SHORT, SHORT_INDICES)(genomes)
-    out = jax.jit(lambda g: kt.curling_rollout_pallas(SHORT, g, SHORT_INDICES, interpret=True))(genomes)
+    out = jax.jit(lambda g: kt.table_rollout_pallas(SHORT, g, SHORT_INDICES, interpret=True))(genomes)
     assert np.abs(np.asarray(out.descriptor) - np.asarray(ref.descriptor)).max() > 0.05
 
 
@@ -178,8 +181,8 @@ def test_evaluate_dispatches_curling_to_its_kernel(monkeypatch):
     """evaluate(fused=True) runs the table kernel (its result equals the kernel's), and the
     kernel is chosen only for what it implements."""
     calls = []
-    real = kt.curling_rollout_pallas
-    monkeypatch.setattr(kt, "curling_rollout_pallas", lambda *a, **k: calls.append(1) or real(*a, **k))
+    real = kt.table_rollout_pallas
+    monkeypatch.setattr(kt, "table_rollout_pallas", lambda *a, **k: calls.append(1) or real(*a, **k))
     genomes = _genomes(0, 60)
     got = jax.jit(lambda g: evaluate(SHORT, g, indices=SHORT_INDICES, with_render=True, fused=True))(genomes)
     assert calls
@@ -187,6 +190,40 @@ def test_evaluate_dispatches_curling_to_its_kernel(monkeypatch):
     assert kernels.supported(make_env("curling"))
     assert kernels.supported(make_env("curling", link_impacts="rigid_arm", wall_material="wall_constants"))
     assert not kernels.supported(make_env("curling", arm="dynamic"))
-    assert not kernels.supported(make_env("billiard"))  # open-loop DMP, ends in a hole
+    assert kernels.supported(make_env("billiard")) and kernels.supported(make_env("billiard", controller_kind="taxons"))
+    assert not kernels.supported(make_env("billiard", arm="dynamic"))
+
+    class OwnEnd(Billiard):
+        def done(self, state):
+            return super().done(state)
+
+    assert not kernels.supported(OwnEnd())
     with pytest.raises(ValueError, match="kinematic"):
-        kt.curling_rollout_pallas(make_env("curling", arm="dynamic"), genomes, (0,))
+        kt.table_rollout_pallas(make_env("curling", arm="dynamic"), genomes, (0,))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class HoleBesideBall(Billiard):
+    """Billiard with a hole 0.4 to the left of the ball's start: an arm sweeping that way pots it."""
+
+    reward_centers: ClassVar[np.ndarray] = np.array([[-0.9, 0.2], [1.5, 1.5]], np.float32)
+    reward_radii: ClassVar[np.ndarray] = np.array([0.3, 0.4], np.float32)
+
+
+@pytest.mark.parametrize("kind", ["dmp", "taxons"])
+def test_billiard_rollout_matches_evaluate(kind):
+    """Both DMPs, 80 steps: the kernel gives evaluate's Rollout, and episodes end in the hole at
+    many different steps (a finished episode stands still and stops counting) while others run
+    to the end."""
+    env = HoleBesideBall(episode_length=80, controller_kind=kind)
+    assert kernels.supported(env)
+    genomes = random_genomes(jax.random.PRNGKey(0), 32, env.controller.genome_size)
+    if kind == "taxons":  # its scale genes start at 1, the action length in [0.5, 1)
+        genomes = genomes.at[:, 6].set(1.0).at[:, 13].set(1.0).at[:, 14].set(0.8)
+    indices = (9, 40, 79)
+    ref = _reference(env, indices, True)(genomes)
+    out = jax.jit(lambda g: kt.table_rollout_pallas(env, g, indices, with_render=True, interpret=True))(genomes)
+    _assert_same(ref, out)
+    steps = np.asarray(ref.steps)
+    assert len(set(steps[steps < 80].tolist())) >= 4 and (steps == 80).sum() >= 4
+    assert (np.asarray(ref.area) == 0).sum() >= 4  # potted in the hole beside the ball
