@@ -1,16 +1,30 @@
 #!/usr/bin/env bash
 # The GPU measurements still owed, in priority order, each under its own time limit and logged to
 # $OUT/log.txt as it goes (a cut call keeps what finished). Every command was run on the CPU at
-# small sizes first. Run from the repository root on the device machine:
-#   OUT=/some/dir bash benchmarks/gpu_pending.sh
-# #19: MJX env steps/s; #15: signature overhead; #17: the one-GPU row of the scaling table;
-# #16: the fused rollout kernels against the jnp path, their kernel counts, Kheperax beside us,
-# and command buffers.
+# small sizes first. Run from the repository root on the device machine, part 1 then part 2
+# (each fits one 600 s call):
+#   OUT=/some/dir bash benchmarks/gpu_pending.sh [1|2]
+# Part 1. #19: MJX env steps/s; #15: signature overhead; #17: the one-GPU row of the scaling
+# table; #16: the fused rollout kernels against the jnp path, their kernel counts, Kheperax beside
+# us, and command buffers.
+# Part 2. #19: the ant maze at 32,768 and at 15 seeds x 200 under vmap; #16: whole runs with the
+# fused kernels (QDJAX_FUSED=1): an NS generation and NS 500k on HardMaze, SERENE 500k at E = 1,
+# STAX on Curling for as long as it lasts.
 set -u
 OUT=${OUT:?set OUT to the folder for the results}
+PART=${1:-1}
 L=$OUT/log.txt
 step() { local t=$1; shift; echo "=== $(date +%T) $*" >> "$L"; timeout "$t" "$@" >> "$L" 2>&1; echo "=== rc $? $(date +%T)" >> "$L"; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/device.txt" 2>&1
+if [ "$PART" = 2 ]; then
+  step 150 python3 benchmarks/throughput.py --env antmaze --batches 200 --seeds 15 --generation-steps 0 --repeats 3 --out "$OUT/antmaze_seeds.json"
+  step 150 python3 benchmarks/throughput.py --env antmaze --batches 32768 --generation-steps 0 --repeats 2 --out "$OUT/antmaze_32768.json"
+  step 90 env QDJAX_FUSED=1 python3 benchmarks/throughput.py --env hardmaze --batches "" --generation-steps 10 --full-run 500000 --full-run-algos ns --out "$OUT/fused_ns.json"
+  step 120 env QDJAX_FUSED=1 python3 benchmarks/throughput.py --env hardmaze --batches "" --generation-steps 0 --full-run 500000 --full-run-algos serene --out "$OUT/fused_serene.json"
+  step 80 env QDJAX_FUSED=1 python3 benchmarks/stax_run.py --work "$OUT/stax_work" --time-limit 60 --out "$OUT/fused_stax_curling.json"
+  echo done >> "$L"
+  exit 0
+fi
 step 100 python3 benchmarks/throughput.py --env antmaze,ant,kuka_push --batches 200,4096 --generation-steps 0 --repeats 3 --out "$OUT/throughput_mjx.json"
 step 80 python3 benchmarks/signatures.py overhead --batches 200,4096,32768 --repeats 3 --out "$OUT/sig_overhead.json"
 step 110 python3 benchmarks/scaling.py --algo ns --budget 100000 --seeds-per-device 15 --compare-vmap --no-scaling --no-progress --out "$OUT/scaling.json"

@@ -10,7 +10,9 @@ Prints a table and writes JSON (default benchmarks/results/throughput_<device>.j
   python benchmarks/throughput.py --batches 200,32768,65536 --full-run 500000   # on a GPU
   python benchmarks/throughput.py --generation-steps 10 --set unroll=4 --full-run 500000 --full-run-algos serene
 
-`--set key=value` applies to the generation and whole-run rows; XLA_FLAGS, if set, is recorded.
+`--set key=value` applies to the generation and whole-run rows; XLA_FLAGS and QDJAX_FUSED (the
+fused kernels' switch), if set, are recorded. `--seeds S` runs each rollout row's batch under
+vmap over S seeds, as a search's seeds are (`--batches ""` skips the rollout rows).
 """
 from __future__ import annotations
 
@@ -63,18 +65,22 @@ def report(row):
     return row
 
 
-def rollout_rows(env_name: str, batches, unrolls, repeats: int):
+def rollout_rows(env_name: str, batches, unrolls, repeats: int, seeds: int = 1):
+    """One row per unroll and batch, yielded as measured. With seeds > 1 the rollout of `batch`
+    genomes runs under vmap over `seeds` (a search's seeds), and the rates count every seed."""
     env = envs.make_env(env_name)
-    rows = []
     for unroll in unrolls:
         f = jax.jit(lambda g, u=unroll: evaluate(env, g, unroll=u).descriptor)
+        if seeds > 1:
+            f = jax.jit(jax.vmap(f))
         for b in batches:
-            genomes = jax.random.normal(jax.random.key(b), (b, env.controller.genome_size))
+            shape = (b, env.controller.genome_size) if seeds == 1 else (seeds, b, env.controller.genome_size)
+            genomes = jax.random.normal(jax.random.key(b), shape)
             first, dt = timed(f, genomes, repeats=repeats)
-            rows.append(report({"kind": "rollout", "env": env_name, "batch": b, "unroll": unroll, "ms": dt * 1e3,
-                                "evals_per_s": b / dt, "steps_per_s": b * env.episode_length / dt,
-                                "compile_s": first - dt}))
-    return rows
+            n = b * seeds
+            yield report({"kind": "rollout", "env": env_name, "batch": b, "seeds": seeds, "unroll": unroll,
+                          "ms": dt * 1e3, "evals_per_s": n / dt, "steps_per_s": n * env.episode_length / dt,
+                          "compile_s": first - dt})
 
 
 def generation_row(env_name: str, budget: int, steps: int, repeats: int, settings: dict):
@@ -120,6 +126,7 @@ def main(argv=None):
     p.add_argument("--batches", default="200,1024,4096")
     p.add_argument("--unroll", default="1", help="comma-separated scan unrolls (rollout and generation rows)")
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--seeds", type=int, default=1, help="rollout rows: each batch under vmap over this many seeds")
     p.add_argument("--generation-steps", type=int, default=10, help="generations per timed chunk (0: skip)")
     p.add_argument("--generation-budget", type=int, default=500_000, help="sizes the archive of the timed generation")
     p.add_argument("--full-run", type=int, default=0, help="also time whole runs of this budget (0: skip)")
@@ -132,7 +139,8 @@ def main(argv=None):
 
     device = device_name()
     xla_flags = os.environ.get("XLA_FLAGS", "")
-    print(f"device: {device}  jax {jax.__version__}  XLA_FLAGS={xla_flags!r}")
+    fused = os.environ.get("QDJAX_FUSED", "")
+    print(f"device: {device}  jax {jax.__version__}  XLA_FLAGS={xla_flags!r}  QDJAX_FUSED={fused!r}")
     print(f"{'kind':<14} {'env':<10} {'batch':>7} {'unroll':>6} {'ms/call':>10} {'evals/s':>12} {'env steps/s':>12}")
     env_names = sorted(envs.ENVIRONMENTS) if a.env == "all" else a.env.split(",")
     out = Path(a.out) if a.out else Path(__file__).parent / "results" / f"throughput_{jax.devices()[0].platform}.json"
@@ -142,11 +150,15 @@ def main(argv=None):
     def keep(new_rows):
         # Rewritten after every row so that a run cut off by a time limit keeps what it measured.
         rows.extend(new_rows)
-        out.write_text(json.dumps({"device": device, "jax": jax.__version__, "xla_flags": xla_flags, "rows": rows},
-                                  indent=2))
+        out.write_text(json.dumps({"device": device, "jax": jax.__version__, "xla_flags": xla_flags,
+                                   "qdjax_fused": fused, "rows": rows}, indent=2))
 
+    if a.seeds < 1:
+        p.error(f"--seeds={a.seeds}: must be >= 1")
+    batches = [int(b) for b in a.batches.split(",")] if a.batches else []
     for name in env_names:
-        keep(rollout_rows(name, [int(b) for b in a.batches.split(",")], [int(u) for u in a.unroll.split(",")], a.repeats))
+        for row in rollout_rows(name, batches, [int(u) for u in a.unroll.split(",")], a.repeats, a.seeds):
+            keep([row])
     # Whole-search rows are for HardMaze when it is among them, else the first environment named.
     search_env = "hardmaze" if "hardmaze" in env_names else env_names[0]
     if a.generation_steps:

@@ -13,7 +13,6 @@ import pytest
 from envs import kernels, make_env
 from qdjax.genome import random_genomes
 
-
 ENVS = {"hardmaze": {}, "collectball": {}, "curling": {}, "billiard": {}, "billiard_taxons": {"controller_kind": "taxons"}}
 
 
