@@ -4,9 +4,9 @@
 # small sizes first. Run from the repository root on the device machine, part 1 then part 2
 # (each fits one 600 s call):
 #   OUT=/some/dir bash benchmarks/gpu_pending.sh [1|2]
-# Part 1. #19: MJX env steps/s; #15: signature overhead; #17: the one-GPU row of the scaling
-# table; #16: the fused rollout kernels against the jnp path, their kernel counts, Kheperax beside
-# us, and command buffers.
+# Part 1, the cheapest to resolve an issue first. #15: signature overhead; #17: the one-GPU row of
+# the scaling table; #16: the fused rollout kernels against the jnp path; #19: MJX env steps/s;
+# #16: kernel counts, Kheperax beside us, and command buffers.
 # Part 2. #19: the ant maze at 32,768 and at 15 seeds x 200 under vmap; #16: whole runs with the
 # fused kernels (QDJAX_FUSED=1): an NS generation and NS 500k on HardMaze, SERENE 500k at E = 1,
 # STAX on Curling for as long as it lasts.
@@ -25,10 +25,10 @@ if [ "$PART" = 2 ]; then
   echo done >> "$L"
   exit 0
 fi
-step 100 python3 benchmarks/throughput.py --env antmaze,ant,kuka_push --batches 200,4096 --generation-steps 0 --repeats 3 --out "$OUT/throughput_mjx.json"
 step 80 python3 benchmarks/signatures.py overhead --batches 200,4096,32768 --repeats 3 --out "$OUT/sig_overhead.json"
 step 110 python3 benchmarks/scaling.py --algo ns --budget 100000 --seeds-per-device 15 --compare-vmap --no-scaling --no-progress --out "$OUT/scaling.json"
 step 130 python3 benchmarks/kernels.py --envs curling,hardmaze,collectball,billiard --batches 200,32768 --no-sweep --repeats 3 --out "$OUT/kernels.json"
+step 100 python3 benchmarks/throughput.py --env antmaze,ant,kuka_push --batches 200,4096 --generation-steps 0 --repeats 3 --out "$OUT/throughput_mjx.json"
 step 30 python3 benchmarks/kernels.py count --batch 200 --out "$OUT/kernel_counts.json"
 step 100 python3 benchmarks/peers.py --fused --repeats 3 --out "$OUT/peers.json"
 # #16 item 2: the rollout's while loop as a CUDA graph (XLA command buffers with WHILE), against
