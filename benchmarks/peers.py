@@ -28,13 +28,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from throughput import median_alternating  # noqa: E402  (this script's folder is on sys.path)
 
 import envs  # noqa: E402
 from envs import kernels  # noqa: E402
@@ -67,21 +68,6 @@ def kheperax_scoring(episode_length: int, batch: int, seed: int = 0):
     # our side keeps the final positions, so that neither returns its transitions to the host.
     fn = jax.jit(lambda p, k: scoring_fn(p, k)[1])
     return (lambda p: fn(p, key)), params, size
-
-
-def median_alternating(fns: dict, args: dict, repeats: int) -> tuple[dict, dict]:
-    """(compile + first call s, median call s) per name; the calls alternate between the names."""
-    first, times = {}, {n: [] for n in fns}
-    for n, f in fns.items():
-        t = time.perf_counter()
-        jax.block_until_ready(f(args[n]))
-        first[n] = time.perf_counter() - t
-    for _ in range(repeats):
-        for n, f in fns.items():
-            t = time.perf_counter()
-            jax.block_until_ready(f(args[n]))
-            times[n].append(time.perf_counter() - t)
-    return first, {n: float(np.median(v)) for n, v in times.items()}
 
 
 def main(argv=None):

@@ -6,7 +6,7 @@
 
 `overhead` times a CollectBall rollout (2000 steps) with and without the depth-5 signature of
 SIGN (62 terms) and TIME-SIGN (363) accumulated inside it, per batch size (median of repeats,
-after compilation). `experiment` runs NS, NS_multi, SIGN, TIME-SIGN, SIGN_K2 and TIME-SIGN_K2 on
+after compilation, the three rollouts' calls alternating). `experiment` runs NS, NS_multi, SIGN, TIME-SIGN, SIGN_K2 and TIME-SIGN_K2 on
 CollectBall with all seeds under `vmap` and writes, per algorithm, the final coverage, the
 coverage along the trajectory of the novelty archive at the chapter's generations (125, 250,
 500, 1000, 2500 and the last) and the balls collected against evaluations; then one figure with
@@ -28,6 +28,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax  # noqa: E402
+from throughput import median_alternating  # noqa: E402  (this script's folder is on sys.path)
 
 import envs  # noqa: E402
 import qdjax  # noqa: E402
@@ -39,27 +40,22 @@ from qdjax.run import Runner, device_name  # noqa: E402
 ALGOS = ("ns", "ns_multi", "sign", "time_sign", "sign_k2", "time_sign_k2")
 
 
-def timed(f, x, repeats: int) -> float:
-    jax.block_until_ready(f(x))
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(f(x))
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
-
-
 def overhead(batches, repeats: int) -> dict:
+    """Per batch, the median times of the plain rollout and of the two signature rollouts, their
+    calls alternating (a shared machine's drift falls on all three)."""
     env = envs.make_env("collectball")
     rows = []
+    fns = {"plain": jax.jit(lambda g: evaluate(env, g).descriptor)}
+    for name, spec in (("sign", PathSignature(5)), ("time_sign", PathSignature(5, time=True))):
+        fns[name] = jax.jit(lambda g, spec=spec: evaluate(env, g, signature=spec).signature)
     for b in batches:
         g = jax.random.normal(jax.random.key(b), (b, env.controller.genome_size))
-        base = timed(jax.jit(lambda g: evaluate(env, g).descriptor), g, repeats)
+        _, median = median_alternating(fns, dict.fromkeys(fns, g), repeats)
+        base = median["plain"]
         row = {"batch": b, "plain_ms": base * 1e3}
-        for name, spec in (("sign", PathSignature(5)), ("time_sign", PathSignature(5, time=True))):
-            dt = timed(jax.jit(lambda g, spec=spec: evaluate(env, g, signature=spec).signature), g, repeats)
-            row[f"{name}_ms"] = dt * 1e3
-            row[f"{name}_overhead"] = dt / base - 1
+        for name in ("sign", "time_sign"):
+            row[f"{name}_ms"] = median[name] * 1e3
+            row[f"{name}_overhead"] = median[name] / base - 1
         print(f"batch {b}: plain {row['plain_ms']:.1f} ms, SIGN +{100 * row['sign_overhead']:.1f} %, "
               f"TIME-SIGN +{100 * row['time_sign_overhead']:.1f} %", flush=True)
         rows.append(row)

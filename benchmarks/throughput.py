@@ -49,6 +49,23 @@ def timed_output(fn, *args, repeats: int = 5):
     return out, first, float(np.median(times))
 
 
+def median_alternating(fns: dict, args: dict, repeats: int) -> tuple[dict, dict]:
+    """(compile + first call s, median call s) per name of `fns`, each called on args[name]; the
+    calls alternate between the names, so that a drift of the machine's speed (a shared CPU, a
+    GPU's clocks) falls on all of them alike."""
+    first, times = {}, {n: [] for n in fns}
+    for n, f in fns.items():
+        t = time.perf_counter()
+        jax.block_until_ready(f(args[n]))
+        first[n] = time.perf_counter() - t
+    for _ in range(repeats):
+        for n, f in fns.items():
+            t = time.perf_counter()
+            jax.block_until_ready(f(args[n]))
+            times[n].append(time.perf_counter() - t)
+    return first, {n: float(np.median(v)) for n, v in times.items()}
+
+
 def timed(fn, *args, repeats: int = 5):
     """(compile+first call seconds, median seconds of the following calls)."""
     return timed_output(fn, *args, repeats=repeats)[1:]
