@@ -17,11 +17,12 @@ L=$OUT/log.txt
 step() { local t=$1; shift; echo "=== $(date +%T) $*" >> "$L"; timeout "$t" "$@" >> "$L" 2>&1; echo "=== rc $? $(date +%T)" >> "$L"; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/device.txt" 2>&1
 if [ "$PART" = 2 ]; then
-  step 150 python3 benchmarks/throughput.py --env antmaze --batches 200 --seeds 15 --generation-steps 0 --repeats 3 --out "$OUT/antmaze_seeds.json"
-  step 150 python3 benchmarks/throughput.py --env antmaze --batches 32768 --generation-steps 0 --repeats 2 --out "$OUT/antmaze_32768.json"
+  step 120 python3 benchmarks/throughput.py --env antmaze --batches 200 --seeds 15 --generation-steps 0 --repeats 3 --out "$OUT/antmaze_seeds.json"
+  step 120 python3 benchmarks/throughput.py --env antmaze --batches 32768 --generation-steps 0 --repeats 2 --out "$OUT/antmaze_32768.json"
   step 90 env QDJAX_FUSED=1 python3 benchmarks/throughput.py --env hardmaze --batches "" --generation-steps 10 --full-run 500000 --full-run-algos ns --out "$OUT/fused_ns.json"
-  step 120 env QDJAX_FUSED=1 python3 benchmarks/throughput.py --env hardmaze --batches "" --generation-steps 0 --full-run 500000 --full-run-algos serene --out "$OUT/fused_serene.json"
-  step 80 env QDJAX_FUSED=1 python3 benchmarks/stax_run.py --work "$OUT/stax_work" --time-limit 60 --out "$OUT/fused_stax_curling.json"
+  step 100 env QDJAX_FUSED=1 python3 benchmarks/throughput.py --env hardmaze --batches "" --generation-steps 0 --full-run 500000 --full-run-algos serene --out "$OUT/fused_serene.json"
+  # its compile alone took 90 s on an H200 (README): a time limit of 120 s leaves steps to time
+  step 170 env QDJAX_FUSED=1 python3 benchmarks/stax_run.py --work "$OUT/stax_work" --time-limit 120 --out "$OUT/fused_stax_curling.json"
   echo done >> "$L"
   exit 0
 fi

@@ -148,7 +148,7 @@ def main(argv=None):
         history = History(arrays)
         saved = json.loads((work / "steps.json").read_text())
         segments, steps = saved["segments"], saved["steps"]
-    compiled = runner._compile(state)
+    runner.compile()
     segment = {"compile_s": runner.compile_seconds, "setup_s": time.perf_counter() - start, "loop_s": 0.0}
     segments.append(segment)
     print(f"{device_name()}  jax {jax.__version__}: {a.algo} {a.env} budget {a.budget}, "
@@ -166,7 +166,7 @@ def main(argv=None):
     while not done() and time.perf_counter() - start < a.time_limit:
         prev = {k: np.asarray(v)[0, -1] for k, v in history.arrays.items()}
         t = time.perf_counter()
-        state, metrics = compiled(state, jnp.int32(1))
+        state, metrics = runner.run_chunk(state, 1)
         jax.block_until_ready(state)
         dt = time.perf_counter() - t
         segment["loop_s"] += dt

@@ -24,7 +24,6 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -105,13 +104,12 @@ def generation_row(env_name: str, budget: int, steps: int, repeats: int, setting
     env = envs.make_env(env_name)
     algo = qdjax.algorithms.build("ns", env, budget, settings, from_text=True)
     runner = Runner(algo, [0], chunk_steps=steps)
-    state, _ = runner.init()
-    compiled = runner._compile(state)
-    jax.block_until_ready(compiled(state, jnp.int32(steps)))  # warm-up
+    state, _ = runner.init()  # compiles the chunk too
+    jax.block_until_ready(runner.run_chunk(state, steps))  # warm-up
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
-        state, m = compiled(state, jnp.int32(steps))
+        state, m = runner.run_chunk(state, steps)
         jax.block_until_ready(state)
         times.append((time.perf_counter() - t) / steps)
     dt = float(np.median(times))

@@ -352,6 +352,12 @@ class Runner:
                 on_chunk(state, history)
         return state, history
 
+    def run_chunk(self, state, n: int):
+        """(state, metrics (chunk_steps, ...)) after `n` <= chunk_steps more steps, through the
+        compiled chunk: what `advance` does per chunk, for benchmarks that time chunks one by one."""
+        self.compile()
+        return self._compiled[2](state, self._n_active(n))
+
     def finished(self, history: History) -> bool:
         return history.steps >= self.algo.n_steps or bool(history.final("evaluations").min() >= self.algo.budget)
 
