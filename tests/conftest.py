@@ -65,6 +65,10 @@ SLOW_TESTS = {
     # Measured on a clean 2-core machine, 2026-12-20 (SERENE through the CLI; Curling compiled twice).
     "test_cli.py::test_reward_aware_algorithms_write_their_plots_and_summary[serene]": 19,
     "test_table.py::test_determinism": 13,
+    # Interpret-mode table kernels (a fresh clone's CI run, 2026-12-20): the other DMP and a
+    # negative control; the main suite keeps TAXONS' DMP and the rollout comparison.
+    "test_table_kernel.py::test_billiard_rollout_matches_evaluate[dmp]": 18,
+    "test_table_kernel.py::test_the_rollout_comparison_sees_a_contact_error": 18,
     # MJX compiles of the ant maze's step (cold cache, 2 cores, 2026-12-20); also marked in the file.
     "test_ant_maze.py::test_same_genome_same_outcome_twice": 60,
     "test_ant_maze.py::test_mjx_step_agrees_with_the_c_mujoco": 39,

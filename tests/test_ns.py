@@ -126,3 +126,29 @@ def test_ns_beats_random_baselines_in_coverage():
     assert final["ns"].min() > final["rs"].max(), final
     assert final["ns"].min() > final["rns"].max(), final
     assert final["ns"].mean() > 1.3 * max(final["rs"].mean(), final["rns"].mean()), final
+
+
+def test_run_chunk_steps_as_advance_does():
+    """Runner.run_chunk (the benchmarks' way to time chunk by chunk) gives advance's state, step
+    for step, and a chunk of n < chunk_steps advances n steps only."""
+    import jax
+    import numpy as np
+
+    import envs
+    import qdjax
+    from qdjax.runner import Runner
+
+    algo = qdjax.make("ns", envs.make_env("point2d"), budget=1000)
+    runner = Runner(algo, [0, 1], chunk_steps=2)
+    state, history = runner.init()
+    whole, _ = runner.advance(state, history)
+    done = 0
+    while done < algo.n_steps:
+        n = min(2, algo.n_steps - done)
+        state, metrics = runner.run_chunk(state, n)
+        done += n
+    assert algo.n_steps % 2 == 1  # the last chunk is a partial one
+    data = lambda x: jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(state)):
+        np.testing.assert_array_equal(np.asarray(data(a)), np.asarray(data(b)))
+    assert int(np.asarray(metrics["evaluations"])[-1, 0]) == 1000

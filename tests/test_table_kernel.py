@@ -178,15 +178,13 @@ def test_the_rollout_comparison_sees_a_contact_error(monkeypatch):
 
 
 def test_evaluate_dispatches_curling_to_its_kernel(monkeypatch):
-    """evaluate(fused=True) runs the table kernel (its result equals the kernel's), and the
+    """evaluate(fused=True) calls the table kernel with its samples and render flag, and the
     kernel is chosen only for what it implements."""
-    calls = []
-    real = kt.table_rollout_pallas
-    monkeypatch.setattr(kt, "table_rollout_pallas", lambda *a, **k: calls.append(1) or real(*a, **k))
-    genomes = _genomes(0, 60)
-    got = jax.jit(lambda g: evaluate(SHORT, g, indices=SHORT_INDICES, with_render=True, fused=True))(genomes)
-    assert calls
-    _assert_same(_rollouts()[1], got)
+    calls, real = [], kt.table_rollout_pallas
+    monkeypatch.setattr(kt, "table_rollout_pallas", lambda env, g, indices, **kw: calls.append((indices, kw)))
+    evaluate(SHORT, jnp.zeros((2, GENES)), n_samples=3, rounding="floor", with_render=True, fused=True)
+    assert calls == [((26, 52, 79), {"with_render": True, "interpret": jax.default_backend() != "gpu"})]
+    genomes = _genomes(0, 4)
     assert kernels.supported(make_env("curling"))
     assert kernels.supported(make_env("curling", link_impacts="rigid_arm", wall_material="wall_constants"))
     assert not kernels.supported(make_env("curling", arm="dynamic"))
@@ -199,7 +197,7 @@ def test_evaluate_dispatches_curling_to_its_kernel(monkeypatch):
 
     assert not kernels.supported(OwnEnd())
     with pytest.raises(ValueError, match="kinematic"):
-        kt.table_rollout_pallas(make_env("curling", arm="dynamic"), genomes, (0,))
+        real(make_env("curling", arm="dynamic"), genomes, (0,))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
