@@ -435,26 +435,29 @@ def hardmaze_rollout_pallas(env, genomes, indices: tuple[int, ...], with_render:
                               block=block, num_warps=num_warps, debug=debug)
     # Outcomes through the env's own functions, on states that carry only the position.
     state = lambda px, py: _position_state(env, px, py)
-    final = jax.vmap(state)(x, y)
-    reward, area = jax.vmap(env.reward)(final)
     at_samples = jax.vmap(jax.vmap(lambda p: state(p[0], p[1])))(sampled)
-    batch = x.shape[0]
+    return rollout_of(env, jax.vmap(state)(x, y), at_samples, with_render)
+
+
+def rollout_of(env, final, at_samples, with_render: bool, steps: jax.Array | None = None) -> Rollout:
+    """A fused rollout's Rollout through the env's own descriptor, reward and render state:
+    `final` the (B,) final states and `at_samples` the (B, K) sample states, each carrying what
+    those functions read; `steps` (B,) the steps taken (None: every episode ran to the end)."""
+    batch, k = jax.tree.leaves(at_samples)[0].shape[:2]
+    reward, area = jax.vmap(env.reward)(final)
+    if with_render:
+        render_states = jax.vmap(jax.vmap(env.render_state))(at_samples)
+    else:
+        render_states = jnp.zeros((batch, k, 0), jnp.float32)
     return Rollout(
         descriptor=jax.vmap(env.descriptor)(final),
         reward=reward,
         area=area,
         points=jax.vmap(jax.vmap(env.descriptor))(at_samples),
-        render_states=render_states_of(env, at_samples, with_render, batch, len(indices)),
-        steps=jnp.full((batch,), int(env.episode_length), jnp.int32),
+        render_states=render_states,
+        steps=jnp.full((batch,), int(env.episode_length), jnp.int32) if steps is None else steps,
         signature=None,
     )
-
-
-def render_states_of(env, at_samples, with_render: bool, batch: int, k: int) -> jax.Array:
-    """The env's render states (B, K, R) of the sample states (batched twice), or (B, K, 0)."""
-    if not with_render:
-        return jnp.zeros((batch, k, 0), jnp.float32)
-    return jax.vmap(jax.vmap(env.render_state))(at_samples)
 
 
 def _position_state(env, x, y):

@@ -30,7 +30,7 @@ from envs import fastsim
 from envs.base import Rollout
 from envs.controllers import MLPController
 from envs.geometry import Walls
-from envs.kernels import Tables, contacts, lasers, launch, mlp, render_states_of, start_state, start_vector
+from envs.kernels import Tables, contacts, lasers, launch, mlp, rollout_of, start_state, start_vector
 
 _INT_MAX = int(np.iinfo(np.int32).max)
 
@@ -258,24 +258,13 @@ def outcomes(env, x: jax.Array, y: jax.Array, sampled: jax.Array, status: jax.Ar
     records (B, K, 2), or (B, K, 20) with the balls for render states, final ball statuses
     (6, B)), through the env's own descriptor, reward and render state on states that carry what
     they read."""
-    batch, k = sampled.shape[:2]
     n = len(env.ball_positions)
     final = jax.vmap(lambda px, py, st: _state(env, px, py, st))(x, y, status.T)
-    reward, area = jax.vmap(env.reward)(final)
-    none = jnp.zeros(n, jnp.int32)
-    points = jax.vmap(jax.vmap(lambda p: env.descriptor(_state(env, p[0], p[1], none))))(sampled)
-    at = lambda r: _state(env, r[0], r[1], r[2 + 2 * n:].astype(jnp.int32), r[2:2 + 2 * n].reshape(n, 2))
-    render_states = render_states_of(env, jax.vmap(jax.vmap(at))(sampled) if with_render else None, with_render,
-                                     batch, k)
-    return Rollout(
-        descriptor=jax.vmap(env.descriptor)(final),
-        reward=reward,
-        area=area,
-        points=points,
-        render_states=render_states,
-        steps=jnp.full((batch,), int(env.episode_length), jnp.int32),
-        signature=None,
-    )
+    if with_render:
+        at = lambda r: _state(env, r[0], r[1], r[2 + 2 * n:].astype(jnp.int32), r[2:2 + 2 * n].reshape(n, 2))
+    else:
+        at = lambda r: _state(env, r[0], r[1], jnp.zeros(n, jnp.int32))
+    return rollout_of(env, final, jax.vmap(jax.vmap(at))(sampled), with_render)
 
 
 def _state(env, x: jax.Array, y: jax.Array, status: jax.Array, balls: jax.Array | None = None):

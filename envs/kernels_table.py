@@ -29,7 +29,7 @@ import numpy as np
 from envs import table
 from envs.base import Rollout
 from envs.controllers import MLPController, PolynomialDMP, TaxonsDMP
-from envs.kernels import launch, mlp, render_states_of, start_state, start_vector
+from envs.kernels import launch, mlp, rollout_of, start_state, start_vector
 
 
 def supported(env) -> bool:
@@ -246,18 +246,11 @@ def _solve(p: table.TableParams, ball: V, velocity: V, spin, arm: Arm, link_mass
     r, m = p.ball_radius, p.ball_mass
     inertia = 0.5 * m * r * r
     normals, dists, shape_velocities = _contacts(p, ball, arm)
-    if link_masses is None:
-        m_n, m_t = [m] * 6, [m / 3.0] * 6
-    else:  # the walls' masses are inf, as in table._impact_masses
-        inf = jnp.float32(jnp.inf)
-        masses = [[inf, inf]] * 4 + link_masses
-        m_n = [1.0 / (1.0 / m + 1.0 / masses[k][0]) for k in range(6)]
-        m_t = [1.0 / (3.0 / m + 1.0 / masses[k][1]) for k in range(6)]
+    inf = jnp.float32(jnp.inf)  # the walls' masses, as in table._impact_masses
+    m_n, m_t = table.reduced_masses(p, None if link_masses is None else [[inf, inf]] * 4 + link_masses)
     for _ in range(p.solver_iterations):
         for k in range(6):
-            other = p.wall_restitution if k < 4 else p.link_restitution
-            restitution = max(p.ball_restitution, other)
-            friction = math.sqrt(p.ball_friction * (p.wall_friction if k < 4 else p.link_friction))
+            friction, restitution = table._materials(p, "wall" if k < 4 else "link")
             n, touching = normals[k], dists[k] < r + p.skin_radius
             r_c = n.scale(-r)
             v_rel = velocity + r_c.perp().scale(spin) - shape_velocities[k]
@@ -384,15 +377,4 @@ def table_rollout_pallas(env, genomes, indices: tuple[int, ...], with_render: bo
     # Outcomes through the env's own functions, on states that carry the ball (and the joints).
     state = lambda r: table.table_state(env.params, r[:2], joints=r[2:4] if r.shape[0] >= 4 else (0.0, 0.0))
     final = jax.vmap(state)(jnp.stack([x, y], -1))
-    at_samples = jax.vmap(jax.vmap(state))(sampled)
-    reward, area = jax.vmap(env.reward)(final)
-    batch = x.shape[0]
-    return Rollout(
-        descriptor=jax.vmap(env.descriptor)(final),
-        reward=reward,
-        area=area,
-        points=jax.vmap(jax.vmap(env.descriptor))(at_samples),
-        render_states=render_states_of(env, at_samples, with_render, batch, len(indices)),
-        steps=final_rows[0],
-        signature=None,
-    )
+    return rollout_of(env, final, jax.vmap(jax.vmap(state))(sampled), with_render, steps=final_rows[0])

@@ -366,24 +366,27 @@ def _impact_masses(p: TableParams, ball, arm: ArmPose, fresh):
     return jnp.stack(out)
 
 
+def reduced_masses(p: TableParams, masses=None) -> tuple[list, list]:
+    """The ball's reduced masses against each of the six shapes along the normal and the tangent
+    (a disc at its rim: 1/m + r^2/I = 3/m). `masses[k][0]`, `masses[k][1]`: shape k's effective
+    masses (`_impact_masses`; None: all immovable)."""
+    m = p.ball_mass
+    if masses is None:
+        return [m] * 6, [m / 3.0] * 6
+    return ([1.0 / (1.0 / m + 1.0 / masses[k][0]) for k in range(6)],
+            [1.0 / (3.0 / m + 1.0 / masses[k][1]) for k in range(6)])
+
+
 def _solve_contacts(p: TableParams, ball, velocity, spin, arm: ArmPose, masses=None):
     """Sequential impulses (restitution, friction) on every touching shape, then projection.
     `masses` (6, 2): the shapes' effective masses (`_impact_masses`; None: all immovable)."""
     r, m = p.ball_radius, p.ball_mass
     inertia = 0.5 * m * r * r
     normals, dists, shape_velocities = _contacts(p, ball, arm)
-    # Reduced masses of the ball against each shape along the normal and the tangent (a disc
-    # at its rim: 1/m + r^2/I = 3/m).
-    if masses is None:
-        m_n, m_t = [m] * 6, [m / 3.0] * 6
-    else:
-        m_n = [1.0 / (1.0 / m + 1.0 / masses[k, 0]) for k in range(6)]
-        m_t = [1.0 / (3.0 / m + 1.0 / masses[k, 1]) for k in range(6)]
+    m_n, m_t = reduced_masses(p, masses)
     for _ in range(p.solver_iterations):
         for k in range(6):
-            other = p.wall_restitution if k < 4 else p.link_restitution
-            restitution = max(p.ball_restitution, other)
-            friction = math.sqrt(p.ball_friction * (p.wall_friction if k < 4 else p.link_friction))
+            friction, restitution = _materials(p, "wall" if k < 4 else "link")
             n, touching = normals[k], dists[k] < r + p.skin_radius
             r_c = -r * n  # centre -> contact point
             v_rel = velocity + _cross(spin, r_c) - shape_velocities[k]
