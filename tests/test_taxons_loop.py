@@ -187,15 +187,15 @@ def test_ask_tell_equals_step():
     algo = qdjax.make("ns_icra", Toy(), 5 * M, generation={"population": M, "k": K},
                       selection={"copies": Q}, archive={"per_generation": Q})
     key = jax.random.key(1)
-    s = algo.init(key)
+    s, step = jax.jit(algo.init)(key), jax.jit(algo.step)
     for _ in range(algo.n_steps):
-        s, _ = algo.step(s)
+        s, _ = step(s)
     t = algo.start(key)
     while not algo.done(t):
         genomes, t = algo.ask(t)
         g = np.asarray(genomes)
         t, _ = algo.tell(t, Outcome(descriptor=g[:, :2], reward=np.zeros(len(g)), area=np.full(len(g), -1)))
     assert int(t.archive.count) == int(s.archive.count) == Q * 5
-    # (equal up to float rounding: step ran op by op here, ask/tell compiled)
+    # (equal up to float rounding: one compiled step against ask and tell compiled apart)
     np.testing.assert_allclose(np.asarray(t.archive.data.genome), np.asarray(s.archive.data.genome), atol=1e-6)
     np.testing.assert_allclose(np.asarray(t.population.genome), np.asarray(s.population.genome), atol=1e-6)
