@@ -203,7 +203,8 @@ def test_init_setting_reaches_the_search():
     env = envs.make_env("point2d")
     for init, nonzero in (("torch", True), ("flax", False)):
         algo = qdjax.make("stax", env, 1000, descriptor={"ae_init": init})
-        learner = algo.descriptor.init(jax.random.key(0), algo.task, algo)
+        # compiled: op by op, flax's initialisers compile dozens of small programs
+        learner = jax.jit(lambda k, algo=algo: algo.descriptor.init(k, algo.task, algo))(jax.random.key(0))
         bias = learner.ae.params["enc_fc"]["bias"]
         assert bool(jnp.any(bias != 0)) == nonzero
     with pytest.raises(ValueError, match="descriptor.ae_init"):
