@@ -10,13 +10,19 @@ fraction of equal rewards and areas over a short episode (rewards: CollectBall's
 collected); then a sweep of the kernel's block and num_warps at the first batch. A kernel that fails to lower or
 run is recorded (its error message) and the script goes on. Mode `count`: kernels per time step
 of the jnp rollout of several envs, counted in the compiled HLO (the ops of the innermost while
-body: fusions, custom calls and the rest, divided by the unroll). JSON goes to --out, rewritten
-after every row, so that a run cut off by a time limit keeps what it measured.
+body: fusions, custom calls and the rest, divided by the unroll). Mode `resources`, on any
+machine: each fused kernel lowered for CUDA, its Triton module compiled for an sm_90 GPU by the
+`triton` package (an optional install, `pip install triton`; its bundled ptxas needs no GPU),
+and the kernel's registers per thread, stack bytes per thread (register spills) and shared
+memory read from the cubin; XLA compiles the same module with its own copy of Triton on a
+GPU, so the figures are a close estimate, not XLA's. JSON goes to --out, rewritten after every
+row, so that a run cut off by a time limit keeps what it measured.
 
   python benchmarks/kernels.py --out $OUT/kernels.json              # on a GPU
   python benchmarks/kernels.py count --out $OUT/kernel_counts.json  # on a GPU
   python benchmarks/kernels.py --interpret --batches 8,20 --episode-length 100 --out /tmp/k.json  # CPU check
   python benchmarks/kernels.py --envs collectball --batches 200 --out $OUT/k.json  # one env
+  python benchmarks/kernels.py resources --batches 200,32768 --episode-length 20  # any machine
 """
 from __future__ import annotations
 
@@ -260,9 +266,71 @@ def count_mode(a):
                 w.error(f"count fused {name}", e)
 
 
+_USAGE = re.compile(r"REG:(\d+) STACK:(\d+) SHARED:(\d+) LOCAL:(\d+)")
+
+
+def compile_for_sm(text: str, params: dict, capability: int) -> dict:
+    """Compile a Triton module to a cubin for compute capability `capability` with the triton
+    package (no GPU needed: its bundled ptxas does the last step), and read the kernel's resource
+    usage from cuobjdump: registers per thread, stack bytes per thread (register spills), shared
+    memory bytes."""
+    import os
+    import subprocess
+    import tempfile
+
+    os.environ.setdefault("TRITON_DEFAULT_FP_FUSION", "1")  # Triton 3.9's default, said aloud (it warns)
+    import triton
+    from triton.backends.compiler import GPUTarget
+
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "kernel.ttir"
+        src.write_text(text)
+        t0 = time.perf_counter()
+        compiled = triton.compile(str(src), target=GPUTarget("cuda", capability, 32),
+                                  options={"num_warps": params["num_warps"], "num_stages": params["num_stages"]})
+        seconds = time.perf_counter() - t0
+        cubin = Path(tmp) / "kernel.cubin"
+        cubin.write_bytes(compiled.asm["cubin"])
+        tool = Path(triton.__file__).parent / "backends" / "nvidia" / "bin" / "cuobjdump"
+        usage = subprocess.run([str(tool), "--dump-resource-usage", str(cubin)], capture_output=True, text=True,
+                               check=True).stdout
+    m = _USAGE.search(usage)
+    if m is None:
+        raise RuntimeError(f"no resource usage in cuobjdump's output: {usage[-500:]}")
+    regs, stack, shared, local = (int(v) for v in m.groups())
+    return {"registers": regs, "stack_bytes": stack, "shared_bytes": shared, "local_bytes": local,
+            "ptx_lines": compiled.asm["ptx"].count("\n"), "compile_s": round(seconds, 1)}
+
+
+def resources_mode(a):
+    """Per env, batch, block and num_warps: the kernel's registers, spills and shared memory for
+    an sm_90 GPU (H100, H200), compiled on this machine by the triton package."""
+    import triton
+
+    out = Path(a.out or Path(__file__).parent / "results" / "kernel_resources.json")
+    w = Writer(out, {**header("resources", a), "triton": triton.__version__, "capability": a.capability})
+    warps = [int(v) for v in a.warps.split(",")] if a.warps else [None]
+    blocks = [int(v) for v in a.blocks.split(",")] if a.blocks else [None]
+    for name in (a.envs or "hardmaze,collectball,curling,billiard").split(","):
+        for batch in (int(b) for b in a.batches.split(",")):
+            for block in blocks:
+                for num_warps in warps:
+                    where = f"resources {name} batch {batch} block {block} warps {num_warps}"
+                    try:
+                        env = envs.make_env(name, **({"episode_length": a.episode_length} if a.episode_length else {}))
+                        genomes = random_genomes(jax.random.PRNGKey(0), batch, env.controller.genome_size)
+                        fn = fused_fn(env, (env.episode_length - 1,), False, block=block, num_warps=num_warps,
+                                      with_render=a.render)
+                        text, params = kernels.triton_module(fn, genomes)
+                        w.row({"env": name, "batch": batch, "block": block or kernels.default_block(batch),
+                               "with_render": a.render, **params, **compile_for_sm(text, params, a.capability)})
+                    except Exception as e:  # noqa: BLE001 - one configuration's failure does not stop the others
+                        w.error(where, e)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("mode", nargs="?", default="time", choices=("time", "count"))
+    p.add_argument("mode", nargs="?", default="time", choices=("time", "count", "resources"))
     p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/kernels_<platform>.json)")
     p.add_argument("--batches", default="200,3000,32768", help="time: comma-separated batch sizes")
     p.add_argument("--repeats", type=int, default=5)
@@ -274,9 +342,13 @@ def main(argv=None):
     p.add_argument("--envs", default=None, help="comma-separated env names (time: those with a fused kernel, default "
                    "curling,hardmaze,collectball,billiard; count: default hardmaze,curling,collectball,redundant_arm)")
     p.add_argument("--batch", type=int, default=200, help="count: batch size")
+    p.add_argument("--blocks", default="", help="resources: comma-separated blocks (default: default_block(batch))")
+    p.add_argument("--warps", default="", help="resources: comma-separated num_warps (default: Triton's)")
+    p.add_argument("--capability", type=int, default=90, help="resources: the GPU's compute capability (H100: 90)")
+    p.add_argument("--render", action="store_true", help="resources: the kernels that also record render states")
     a = p.parse_args(argv)
     print(f"{a.mode}: {device_name()}, jax {jax.__version__}", flush=True)
-    (count_mode if a.mode == "count" else time_mode)(a)
+    {"time": time_mode, "count": count_mode, "resources": resources_mode}[a.mode](a)
 
 
 if __name__ == "__main__":

@@ -177,13 +177,17 @@ def contacts(world: fastsim.PixelWorld, disk_mask, x, y, theta):
 def lasers(robot: fastsim.Robot, world: fastsim.PixelWorld, tables: Tables, refs, x, y, theta):
     """`fastsim.pixel_lasers` for vectors of poses (x, y, theta of shape (N,)): one reading (N,)
     per laser. `refs` maps "obstacle", "index", "checks", "line" to the tables (refs or arrays);
-    each laser is one (N, n_checks) tile of checks, reduced over its last axis."""
+    each laser is one (n_checks, N) tile of checks, reduced over its first axis. The genomes
+    run along the tile's last axis because Triton spreads that axis over a warp's threads and
+    gives the per-genome vectors the tile's layout: with the genomes first, every thread held
+    all N genomes' values (for HardMaze at N = 16: 255 registers and 5.6 KB of spills per
+    thread, `benchmarks/kernels.py resources`)."""
     r, pad = world.laser_reach, world.laser_pad
     width = world.size + 2 * pad
     rng = jnp.float32(robot.laser_range)
     x1, y1 = fastsim.to_pixel(world, x), fastsim.to_pixel(world, y)
     lanes = jnp.shape(x)[0]
-    column = jax.lax.broadcasted_iota(jnp.int32, (lanes, tables.n_checks), 1)
+    column = jax.lax.broadcasted_iota(jnp.int32, (tables.n_checks, lanes), 0)
     readings = []
     for angle in np.radians(np.asarray(robot.laser_angles_deg, np.float64)).astype(np.float32).tolist():
         a = theta + np.float32(angle)
@@ -192,11 +196,11 @@ def lasers(robot: fastsim.Robot, world: fastsim.PixelWorld, tables: Tables, refs
         valid = (jnp.abs(dx) <= r) & (jnp.abs(dy) <= r)
         cell = jnp.clip(dy + r, 0, 2 * r) * (2 * r + 1) + jnp.clip(dx + r, 0, 2 * r)
         row = jnp.where(valid, _take(refs["index"], cell, tables.index.size), 0)
-        packed = _take(refs["checks"], row[:, None] * tables.n_checks + column, tables.checks.size)
+        packed = _take(refs["checks"], row[None, :] * tables.n_checks + column, tables.checks.size)
         offset, step = packed >> 8, packed & 255
-        flat = ((y1 + pad) * width + (x1 + pad))[:, None] + offset
+        flat = ((y1 + pad) * width + (x1 + pad))[None, :] + offset
         blocked = _take(refs["obstacle"], flat, tables.obstacle.size) != 0
-        step = jnp.min(jnp.where(blocked, step, fastsim._NO_HIT), axis=-1)
+        step = jnp.min(jnp.where(blocked, step, fastsim._NO_HIT), axis=0)
         hit = step < fastsim._NO_HIT
         pixel = _take(refs["line"], row * tables.line_len + jnp.where(hit, step, 0), tables.line.size)
         ex = x - (x1 + ((pixel >> 8) - 128)).astype(jnp.float32) / jnp.float32(world.scale)
@@ -367,6 +371,38 @@ def launch(model: Model, genomes, indices: tuple[int, ...], name: str, interpret
     sampled = jnp.transpose(sampled, (2, 0, 1))[:, jnp.asarray(inverse.reshape(-1))]  # (B, K, 2)
     final_rows = final[0][: rows * batch_pad].reshape(rows, batch_pad)[:, :batch] if rows else None
     return x[:batch], y[:batch], sampled, final_rows
+
+
+def triton_module(fn, *args) -> tuple[str, dict]:
+    """For inspection: the Triton module (text) of the one Pallas kernel in the jitted `fn`
+    (e.g. of `fused_rollout` with interpret=False), lowered for CUDA on any host backend, and
+    its launch parameters (num_warps, num_stages, grid_x). `benchmarks/kernels.py resources`
+    compiles it for a GPU to read its registers and spills."""
+    from jax._src.lib.mlir import ir
+    from jax._src.lib.triton import dialect
+
+    module = fn.trace(*args).lower(lowering_platforms=("cuda",)).compiler_ir("stablehlo")
+    calls = []
+
+    def walk(op):
+        for region in op.regions:
+            for block in region.blocks:
+                for inner in block.operations:
+                    if inner.name == "stablehlo.custom_call" and "triton" in str(inner.attributes["call_target_name"]):
+                        calls.append(inner)
+                    walk(inner)
+
+    walk(module.operation)
+    if len(calls) != 1:
+        raise RuntimeError(f"expected one Triton kernel, found {len(calls)}")
+    config = calls[0].attributes["mhlo.backend_config"]
+    params = {config[i].name: ir.IntegerAttr(config[i].attr).value for i in range(len(config))
+              if config[i].name in ("num_warps", "num_stages", "grid_x")}
+    context = ir.Context()
+    dialect.register_dialect(context)
+    with context:  # the module travels serialised (MLIR bytecode); printed, another Triton parses it
+        text = str(ir.Module.parse(ir.StringAttr(config["ir"]).value_bytes))
+    return text, params
 
 
 def fused_rollout(env, genomes, indices: tuple[int, ...], **kwargs) -> Rollout:

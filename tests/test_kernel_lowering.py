@@ -4,7 +4,8 @@ JAX lowers a program for another platform than the one it runs on (`lower(loweri
 ("cuda",))`), which for a `pallas_call` runs Pallas' Triton lowering rules: every operation of
 the kernel must have one, and the block shapes must suit Triton. This is what fails first when a
 kernel uses an operation the GPU backend lacks, and the interpret-mode tests cannot see it.
-Compiling the Triton module to GPU code still needs a GPU (`benchmarks/kernels.py`)."""
+Compiling the Triton module to GPU code takes the `triton` package (`benchmarks/kernels.py
+resources`, which reads the registers and spills), timing it a GPU."""
 from __future__ import annotations
 
 import jax
@@ -38,3 +39,17 @@ def test_the_lowering_check_sees_an_operation_triton_lacks(monkeypatch):
     fn = jax.jit(lambda g: kernels.fused_rollout(env, g, (19,), interpret=False).descriptor)
     with pytest.raises(Exception, match="supported in Triton"):
         fn.trace(genomes).lower(lowering_platforms=("cuda",))
+
+
+def test_laser_tiles_put_the_genomes_last():
+    """The lasers' tiles of checks are (n_checks, block): Triton spreads a tile's last axis over
+    a warp's threads and gives the per-genome vectors the tile's layout, so with the genomes
+    first every thread held every genome's weights and state (255 registers and 5.6 KB of
+    spills per thread for HardMaze; 149 and 32 B since, compiled for sm_90 by triton 3.9)."""
+    env = make_env("hardmaze", episode_length=4)
+    genomes = random_genomes(jax.random.PRNGKey(0), 16, env.controller.genome_size)
+    fn = jax.jit(lambda g: kernels.fused_rollout(env, g, (3,), interpret=False, num_warps=2))
+    text, params = kernels.triton_module(fn, genomes)
+    assert params == {"grid_x": 1, "num_stages": 3, "num_warps": 2}
+    n_checks = kernels.Tables.of(env.pixels).n_checks
+    assert f"tensor<{n_checks}x16xi32>" in text and f"tensor<16x{n_checks}xi32>" not in text
