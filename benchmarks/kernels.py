@@ -28,8 +28,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
+import subprocess
 import sys
+import tempfile
 import time
 import traceback
 from collections import Counter
@@ -274,11 +277,6 @@ def compile_for_sm(text: str, params: dict, capability: int) -> dict:
     package (no GPU needed: its bundled ptxas does the last step), and read the kernel's resource
     usage from cuobjdump: registers per thread, stack bytes per thread (register spills), shared
     memory bytes."""
-    import os
-    import subprocess
-    import tempfile
-
-    os.environ.setdefault("TRITON_DEFAULT_FP_FUSION", "1")  # Triton 3.9's default, said aloud (it warns)
     import triton
     from triton.backends.compiler import GPUTarget
 
@@ -305,6 +303,7 @@ def compile_for_sm(text: str, params: dict, capability: int) -> dict:
 def resources_mode(a):
     """Per env, batch, block and num_warps: the kernel's registers, spills and shared memory for
     an sm_90 GPU (H100, H200), compiled on this machine by the triton package."""
+    os.environ.setdefault("TRITON_DEFAULT_FP_FUSION", "1")  # Triton 3.9's default, said aloud (it warns)
     import triton
 
     out = Path(a.out or Path(__file__).parent / "results" / "kernel_resources.json")
@@ -312,20 +311,23 @@ def resources_mode(a):
     warps = [int(v) for v in a.warps.split(",")] if a.warps else [None]
     blocks = [int(v) for v in a.blocks.split(",")] if a.blocks else [None]
     for name in (a.envs or "hardmaze,collectball,curling,billiard").split(","):
+        try:
+            env = envs.make_env(name, **({"episode_length": a.episode_length} if a.episode_length else {}))
+        except Exception as e:  # noqa: BLE001 - one env's failure does not stop the others
+            w.error(f"resources {name}", e)
+            continue
         for batch in (int(b) for b in a.batches.split(",")):
+            genomes = random_genomes(jax.random.key(0), batch, env.controller.genome_size)
             for block in blocks:
                 for num_warps in warps:
-                    where = f"resources {name} batch {batch} block {block} warps {num_warps}"
                     try:
-                        env = envs.make_env(name, **({"episode_length": a.episode_length} if a.episode_length else {}))
-                        genomes = random_genomes(jax.random.PRNGKey(0), batch, env.controller.genome_size)
                         fn = fused_fn(env, (env.episode_length - 1,), False, block=block, num_warps=num_warps,
                                       with_render=a.render)
                         text, params = kernels.triton_module(fn, genomes)
                         w.row({"env": name, "batch": batch, "block": block or kernels.default_block(batch),
                                "with_render": a.render, **params, **compile_for_sm(text, params, a.capability)})
                     except Exception as e:  # noqa: BLE001 - one configuration's failure does not stop the others
-                        w.error(where, e)
+                        w.error(f"resources {name} batch {batch} block {block} warps {num_warps}", e)
 
 
 def main(argv=None):

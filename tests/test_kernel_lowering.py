@@ -5,7 +5,7 @@ JAX lowers a program for another platform than the one it runs on (`lower(loweri
 the kernel must have one, and the block shapes must suit Triton. This is what fails first when a
 kernel uses an operation the GPU backend lacks, and the interpret-mode tests cannot see it.
 Compiling the Triton module to GPU code takes the `triton` package (`benchmarks/kernels.py
-resources`, which reads the registers and spills), timing it a GPU."""
+resources`, which reads the registers and spills); timing it takes a GPU."""
 from __future__ import annotations
 
 import jax
@@ -47,7 +47,7 @@ def test_laser_tiles_put_the_genomes_last():
     first every thread held every genome's weights and state (255 registers and 5.6 KB of
     spills per thread for HardMaze; 149 and 32 B since, compiled for sm_90 by triton 3.9)."""
     env = make_env("hardmaze", episode_length=4)
-    genomes = random_genomes(jax.random.PRNGKey(0), 16, env.controller.genome_size)
+    genomes = random_genomes(jax.random.key(0), 16, env.controller.genome_size)
     fn = jax.jit(lambda g: kernels.fused_rollout(env, g, (3,), interpret=False, num_warps=2))
     text, params = kernels.triton_module(fn, genomes)
     assert params == {"grid_x": 1, "num_stages": 3, "num_warps": 2}

@@ -92,4 +92,3 @@ def test_one_device_summary_records_it(tmp_path):
     summary = qdjax.run.run_to_dir("ns", "point2d", 140, [0, 1], tmp_path / "r", settings={"generation.population": 20},
                                    progress=False, plots=False, devices=1)
     assert summary["n_devices"] == 1 and summary["devices"] == [str(select_devices()[0])]
-
