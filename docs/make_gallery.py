@@ -1,5 +1,8 @@
 """Render docs/envs.png: every registered environment's 64x64 frame at the start and after a
-random policy (N(0, 1) genome), as the autoencoders of TAXONS/STAX see them.
+random policy, as the autoencoders of TAXONS/STAX see them.  The genome is drawn as a search
+draws its first population: by the controller's declared gene rules where it has them (the
+Ant's periods in U(10, 50) steps, Kuka's via-points in U(-1, 1): an N(0, 1) draw moves
+neither), else N(0, 1) clipped to the default bounds.
 
   python docs/make_gallery.py
 """
@@ -15,6 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import envs  # noqa: E402
 from envs.base import evaluate  # noqa: E402
+from qdjax.genome import initial_genomes, random_genomes  # noqa: E402
 
 
 def main(out: str = "docs/envs.png", seed: int = 3) -> None:
@@ -28,7 +32,8 @@ def main(out: str = "docs/envs.png", seed: int = 3) -> None:
     for col, name in enumerate(names):
         env = envs.make_env(name)
         start = env.render(env.render_state(env.reset()))
-        genome = jax.random.normal(jax.random.key(seed), (1, env.controller.genome_size))
+        key, genes = jax.random.key(seed), getattr(env.controller, "genes", None)
+        genome = initial_genomes(key, 1, genes) if genes is not None else random_genomes(key, 1, env.controller.genome_size)
         final = env.render(evaluate(env, genome, with_render=True).render_states[0, -1])
         for row, (img, label) in enumerate([(start, "start"), (final, "random policy, final")]):
             ax = axes[row, col]
