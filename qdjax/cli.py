@@ -84,7 +84,8 @@ def _run_options(r: argparse.ArgumentParser) -> None:
     r.add_argument("--devices", type=int, default=None, metavar="N",
                    help="spread the seeds over the first N local devices (default: all of them); the results "
                         "are the same for any N")
-    r.add_argument("--chunk", type=int, default=None, help="steps per compiled chunk (default: about 2%% of the run)")
+    r.add_argument("--chunk", type=int, default=None, help="steps per compiled chunk (default: about 2%% of the run); fewer where a "
+                        "chunk would last over 10 s")
     r.add_argument("--checkpoint-every", type=float, default=60.0, metavar="SECONDS",
                    help="write checkpoint.npz at least this often (default 60); SIGINT / SIGTERM also checkpoint")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -5,8 +5,8 @@ algorithm, its settings and the environment's parameters (built and validated), 
 memory the budget implies, the output folder (a folder, writable, empty unless --overwrite or
 --resume), and for --resume the checkpoint (readable, of this run and version). Only then does
 --overwrite remove the old run's files, and config.json is written first. The search is compiled
-with a progress line and runs under `Interrupts`: SIGINT / SIGTERM stop it at the next chunk with
-a checkpoint (`Stopped`), checkpoints are also written every `checkpoint_seconds`, and a finished
+with a progress line and runs under `Interrupts`: SIGINT / SIGTERM stop it at the next chunk
+(chunks last about `runner.CHUNK_SECONDS` at most) with a checkpoint (`Stopped`), checkpoints are also written every `checkpoint_seconds`, and a finished
 run is reported as finished rather than recomputed. A folder without summary.json is an
 unfinished run.
 

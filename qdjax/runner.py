@@ -2,7 +2,12 @@
 interruptions.
 
 The search is compiled once: `vmap` over seeds of a `lax.scan` over a chunk of steps; the host
-only loops over chunks to collect metrics (`History`), report progress and checkpoint.
+only loops over chunks to collect metrics (`History`), report progress and checkpoint. A chunk
+runs as many of its steps as its `n_active` argument says (the rest are skipped branches), so
+the host also bounds each chunk's wall time (`CHUNK_SECONDS`) from the last chunk's seconds per
+step, without compiling again: a slow run still reports, checkpoints and answers a signal every
+few seconds (a cluster's SIGTERM comes with a short grace period), and its results are the
+same for any chunking.
 Compilation runs in a worker thread so that the main thread can report it ("compiling stax for
 curling... 41 s") and react to SIGINT / SIGTERM at once (`Interrupts`): during compilation there
 is nothing to save and the process exits; during the run the current chunk finishes, the caller
@@ -42,6 +47,8 @@ from jax.sharding import PartitionSpec as P
 from qdjax import task as task_lib
 
 AXIS = "seeds"  # the mesh axis that the seeds lie on
+CHUNK_SECONDS = 10.0  # the wall time a chunk aims at (None in `Runner`: chunk_steps steps each)
+CHUNK_GROWTH = 8  # at most this many times the previous chunk's steps (its step time was a guess)
 
 
 def device_name(d: jax.Device | None = None) -> str:
@@ -211,10 +218,14 @@ class Runner:
     (False: then only the first device is used)."""
 
     def __init__(self, algo, seeds: Sequence[int], chunk_steps: int | None = None,
-                 devices: int | Sequence[jax.Device] | None = None, sharded: bool | None = None):
+                 devices: int | Sequence[jax.Device] | None = None, sharded: bool | None = None,
+                 chunk_seconds: float | None = CHUNK_SECONDS):
         self.algo, self.seeds = algo, [int(s) for s in seeds]
         n = algo.n_steps
         self.chunk_steps = int(chunk_steps or max(1, min(n, math.ceil(n / 50))))
+        if chunk_seconds is not None and not chunk_seconds > 0:
+            raise ValueError(f"chunk_seconds={chunk_seconds!r} is invalid: must be > 0 seconds, or None")
+        self.chunk_seconds = chunk_seconds
         self.compile_seconds = 0.0
         n_seeds = len(self.seeds)
         chosen = select_devices(devices)
@@ -227,10 +238,13 @@ class Runner:
         per_device = self.slots // len(self.devices)
 
         def chunk(state, n_active):
+            skipped = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(algo.metrics, state))
+
             def body(s, i):
                 # The predicate is the same for every seed (unbatched), so this stays a real
-                # branch under vmap: steps past the end of the run cost nothing.
-                return jax.lax.cond(i < n_active, algo.step, lambda s: (s, algo.metrics(s)), s)
+                # branch under vmap: steps past n_active cost nothing (their metrics rows are
+                # zeros, never read: `History.extend` keeps the first n).
+                return jax.lax.cond(i < n_active, algo.step, lambda s: (s, skipped), s)
 
             return jax.lax.scan(body, state, jnp.arange(self.chunk_steps))
 
@@ -330,6 +344,17 @@ class Runner:
         state = init(self.keys())
         return state, History.from_metrics(self.history_of(metrics(state)))
 
+    def next_chunk(self, remaining: int, last: tuple[int, float] | None) -> int:
+        """Steps of the next chunk: chunk_steps, or fewer so that it lasts about chunk_seconds at
+        the last chunk's (steps, wall seconds) rate; the first chunk (no rate yet) runs 1 step."""
+        n = min(self.chunk_steps, remaining)
+        if self.chunk_seconds is None:
+            return n
+        if last is None:
+            return 1
+        steps, seconds = last
+        return max(1, min(n, CHUNK_GROWTH * steps, int(self.chunk_seconds * steps / max(seconds, 1e-9))))
+
     def advance(self, state, history: History, progress=None, on_chunk=None, should_stop=None):
         """Run the remaining steps; `on_chunk(state, history)` after each chunk; stops early
         (at a chunk boundary) once `should_stop()` is true."""
@@ -337,12 +362,15 @@ class Runner:
         chunk = self._compiled[2]
         self.latest = (state, history)
         budget = self.algo.budget
+        last = None  # (steps, wall seconds) of the last chunk
         while history.steps < self.algo.n_steps and history.final("evaluations").min() < budget:
             if should_stop is not None and should_stop():
                 break
-            n = min(self.chunk_steps, self.algo.n_steps - history.steps)
+            n = self.next_chunk(self.algo.n_steps - history.steps, last)
+            t = time.perf_counter()
             new_state, metrics = chunk(state, self._n_active(n))
-            history = history.extend(self.history_of(metrics), n)
+            history = history.extend(self.history_of(metrics), n)  # (on the host: the chunk has ended)
+            last = (n, time.perf_counter() - t)
             state = new_state
             self.latest = (state, history)
             if progress is not None:
@@ -353,8 +381,9 @@ class Runner:
         return state, history
 
     def run_chunk(self, state, n: int):
-        """(state, metrics (chunk_steps, ...)) after `n` <= chunk_steps more steps, through the
-        compiled chunk: what `advance` does per chunk, for benchmarks that time chunks one by one."""
+        """(state, metrics (seeds, chunk_steps, ...)) after `n` <= chunk_steps more steps, through the
+        compiled chunk: what `advance` does per chunk, for benchmarks that time chunks one by one.
+        Metrics rows from n on are zeros."""
         self.compile()
         return self._compiled[2](state, self._n_active(n))
 

@@ -151,4 +151,41 @@ def test_run_chunk_steps_as_advance_does():
     data = lambda x: jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
     for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(state)):
         np.testing.assert_array_equal(np.asarray(data(a)), np.asarray(data(b)))
-    assert int(np.asarray(metrics["evaluations"])[-1, 0]) == 1000
+    evaluations = np.asarray(metrics["evaluations"])
+    assert (evaluations[:, n - 1] == 1000).all()  # (seeds, chunk_steps)
+    assert (evaluations[:, n:] == 0).all()  # the skipped step's row is padding
+
+
+def test_chunks_bounded_in_time_give_the_same_run():
+    """A chunk's steps follow the last chunk's wall time (CHUNK_SECONDS), through the same
+    compiled program; the run's state and history do not depend on the chunking."""
+    import jax
+    import numpy as np
+    import pytest
+
+    import envs
+    import qdjax
+    from qdjax.runner import CHUNK_GROWTH, Runner
+
+    algo = qdjax.make("ns", envs.make_env("point2d"), budget=600)
+    runner = Runner(algo, [0, 1], chunk_steps=algo.n_steps, chunk_seconds=None)
+    state0, history0 = runner.init()
+    whole, whole_history = runner.advance(state0, history0)
+    sizes = []
+    runner.chunk_seconds = 1e-9  # every chunk after the first: 1 step
+    chunked, chunked_history = runner.advance(state0, history0, on_chunk=lambda s, h: sizes.append(h.steps))
+    assert sizes == list(range(1, algo.n_steps + 1))
+    data = lambda x: jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(chunked)):
+        np.testing.assert_array_equal(np.asarray(data(a)), np.asarray(data(b)))
+    for name, values in whole_history.arrays.items():
+        np.testing.assert_array_equal(values, chunked_history.arrays[name], err_msg=name)
+
+    runner.chunk_seconds, runner.chunk_steps = 10.0, 500
+    assert runner.next_chunk(400, None) == 1  # no rate yet
+    assert runner.next_chunk(400, (10, 1.0)) == min(100, CHUNK_GROWTH * 10)  # 10 steps/s for 10 s, growth-capped
+    assert runner.next_chunk(400, (100, 5.0)) == 200  # 20 steps/s
+    assert runner.next_chunk(150, (100, 5.0)) == 150  # what is left
+    assert runner.next_chunk(400, (1, 60.0)) == 1  # slower than the bound: still a step
+    with pytest.raises(ValueError, match="chunk_seconds=0"):
+        Runner(algo, [0], chunk_seconds=0)
