@@ -102,6 +102,8 @@ kinematics of this 8-level chain into kernels whose cost grows exponentially wit
 a rollout step at batch 1 costs 15 ms on 2 idle cores (45 ms under load), against 0.3 to 0.6 ms
 with the older emitters (`compiler_options()`, for jax.jit; or
 XLA_FLAGS=--xla_cpu_use_fusion_emitters=false), which also halve the compile (10 to 20 s).
+The shallower ants need no such option: the Ant's 50-step rollout costs 2.48 / 2.66 ms per step
+at batch 1 and 54 / 57 ms at batch 32 with the new / older emitters, the ant maze's 21.6 / 23.0 ms.
 """
 from __future__ import annotations
 
