@@ -128,12 +128,16 @@ def test_ns_beats_random_baselines_in_coverage():
     assert final["ns"].mean() > 1.3 * max(final["rs"].mean(), final["rns"].mean()), final
 
 
+def assert_same_state(a, b):
+    """Bitwise equality of two search states (PRNG keys compared by their data)."""
+    data = lambda x: jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(data(x)), np.asarray(data(y)))
+
+
 def test_run_chunk_steps_as_advance_does():
     """Runner.run_chunk (the benchmarks' way to time chunk by chunk) gives advance's state, step
     for step, and a chunk of n < chunk_steps advances n steps only."""
-    import jax
-    import numpy as np
-
     import envs
     import qdjax
     from qdjax.runner import Runner
@@ -148,9 +152,7 @@ def test_run_chunk_steps_as_advance_does():
         state, metrics = runner.run_chunk(state, n)
         done += n
     assert algo.n_steps % 2 == 1  # the last chunk is a partial one
-    data = lambda x: jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
-    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(state)):
-        np.testing.assert_array_equal(np.asarray(data(a)), np.asarray(data(b)))
+    assert_same_state(whole, state)
     evaluations = np.asarray(metrics["evaluations"])
     assert (evaluations[:, n - 1] == 1000).all()  # (seeds, chunk_steps)
     assert (evaluations[:, n:] == 0).all()  # the skipped step's row is padding
@@ -159,10 +161,6 @@ def test_run_chunk_steps_as_advance_does():
 def test_chunks_bounded_in_time_give_the_same_run():
     """A chunk's steps follow the last chunk's wall time (CHUNK_SECONDS), through the same
     compiled program; the run's state and history do not depend on the chunking."""
-    import jax
-    import numpy as np
-    import pytest
-
     import envs
     import qdjax
     from qdjax.runner import CHUNK_GROWTH, Runner
@@ -175,9 +173,7 @@ def test_chunks_bounded_in_time_give_the_same_run():
     runner.chunk_seconds = 1e-9  # every chunk after the first: 1 step
     chunked, chunked_history = runner.advance(state0, history0, on_chunk=lambda s, h: sizes.append(h.steps))
     assert sizes == list(range(1, algo.n_steps + 1))
-    data = lambda x: jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
-    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(chunked)):
-        np.testing.assert_array_equal(np.asarray(data(a)), np.asarray(data(b)))
+    assert_same_state(whole, chunked)
     for name, values in whole_history.arrays.items():
         np.testing.assert_array_equal(values, chunked_history.arrays[name], err_msg=name)
 
