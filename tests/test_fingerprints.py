@@ -5,7 +5,14 @@ meant to alter results, and say why in the commit.
 
 The runs are made in one child process with XLA's default flags: the test session compiles
 without LLVM optimisation (tests/xla_flags.py), which reorders a few float sums, and CMA-ME and
-the learned spaces amplify that last bit; a fingerprint must be what a user's run gives."""
+the learned spaces amplify that last bit; a fingerprint must be what a user's run gives.
+
+The learned entries (slow tests) are also machine-dependent: on one and the same commit, the
+TAXONS family's archives changed with the CPU devices XLA was given (measured with
+--xla_force_host_platform_device_count=4), and its recorded entries did not reproduce on a later
+machine from the commit that recorded them. So a learned mismatch is first checked by running
+the recording commit (`git log tests/data/fingerprints.npz`) on the same machine: if it gives
+what HEAD gives, the machine changed, not the code, and the entries are regenerated."""
 from __future__ import annotations
 
 import subprocess
@@ -19,6 +26,7 @@ from fingerprints import OUT, RUNS
 
 LEARNED = {"taxons", "taxo_n", "taxo_s", "nt", "taxons_stax"} | {n for n in RUNS if n.startswith("stax")}
 SCRIPT = Path(__file__).with_name("fingerprints.py")
+LEARNED_HINT = " (a learned space: if the recording commit gives this too on this machine, the machine changed; see the module docstring)"
 
 
 @pytest.fixture(scope="module")
@@ -48,11 +56,12 @@ def test_fingerprint_unchanged(recorded, now, name):
     got = {k: v for k, v in now.items() if k.startswith(f"{name}/")}
     want = {k: v for k, v in recorded.items() if k.startswith(f"{name}/")}
     assert sorted(got) == sorted(want)
+    hint = LEARNED_HINT if name in LEARNED else ""
     for key, value in want.items():
         if np.issubdtype(value.dtype, np.integer):
-            np.testing.assert_array_equal(got[key], value, err_msg=key)
+            np.testing.assert_array_equal(got[key], value, err_msg=key + hint)
         else:
-            np.testing.assert_allclose(got[key], value, rtol=1e-5, atol=1e-5, err_msg=key)
+            np.testing.assert_allclose(got[key], value, rtol=1e-5, atol=1e-5, err_msg=key + hint)
 
 
 def test_the_child_compiles_with_xla_defaults():
