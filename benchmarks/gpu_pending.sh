@@ -18,6 +18,7 @@ set -u
 OUT=${OUT:?set OUT to the folder for the results}
 R=${RESULTS:-/tmp/gpu_results}
 PART=${1:-1}
+case "$PART" in 1|2|p) ;; *) echo "gpu_pending.sh: part '$PART' is none of 1, 2, p" >&2; exit 2 ;; esac
 L=$OUT/log.txt
 mkdir -p "$R"
 pack() { tar -cf "$OUT/.results.tar" -C "$R" . && mv "$OUT/.results.tar" "$OUT/results.tar"; }
@@ -46,7 +47,7 @@ case "$PART" in
   p)
     sig; scaling; mjx; antmaze_large; kernels
     ;;
-  *)
+  1)
     sig; scaling; kernels; mjx
     step 30 python3 benchmarks/kernels.py count --batch 200 --out "$R/kernel_counts.json"
     step 100 python3 benchmarks/peers.py --fused --repeats 3 --out "$R/peers.json"

@@ -15,7 +15,7 @@ import argparse
 import sys
 
 import envs
-from qdjax import algorithms
+from qdjax import algorithms, runner
 from qdjax import config as config_lib
 
 
@@ -85,7 +85,7 @@ def _run_options(r: argparse.ArgumentParser) -> None:
                    help="spread the seeds over the first N local devices (default: all of them); the results "
                         "are the same for any N")
     r.add_argument("--chunk", type=int, default=None, help="steps per compiled chunk (default: about 2%% of the run); fewer where a "
-                        "chunk would last over 10 s")
+                        f"chunk would last over {runner.CHUNK_SECONDS:g} s")
     r.add_argument("--checkpoint-every", type=float, default=60.0, metavar="SECONDS",
                    help="write checkpoint.npz at least this often (default 60); SIGINT / SIGTERM also checkpoint")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -171,10 +171,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "list":
         _list()
         return 0
-    from qdjax.runner import Interrupts, Stopped
 
     # Until the run installs its own handling, a signal finds nothing to save: exit at once.
-    guard = Interrupts("interrupted before the run started: nothing was written").__enter__()
+    guard = runner.Interrupts("interrupted before the run started: nothing was written").__enter__()
     guard.compiling = True
     try:
         if args.command == "show":
@@ -203,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"qdjax: error: {e}", file=sys.stderr)
         return 2
-    except Stopped as e:
+    except runner.Stopped as e:
         where = f"{args.out}/<cell>/" if args.command == "experiment" else f"{args.out}/"
         print(f"qdjax: {e}; checkpoint saved in {where}checkpoint.npz: continue with the same command and "
               "--resume", file=sys.stderr)

@@ -6,9 +6,9 @@ memory the budget implies, the output folder (a folder, writable, empty unless -
 --resume), and for --resume the checkpoint (readable, of this run and version). Only then does
 --overwrite remove the old run's files, and config.json is written first. The search is compiled
 with a progress line and runs under `Interrupts`: SIGINT / SIGTERM stop it at the next chunk
-(chunks last about `runner.CHUNK_SECONDS` at most) with a checkpoint (`Stopped`), checkpoints are also written every `checkpoint_seconds`, and a finished
-run is reported as finished rather than recomputed. A folder without summary.json is an
-unfinished run.
+(chunks last about `runner.CHUNK_SECONDS` at most) with a checkpoint (`Stopped`), checkpoints
+are also written every `checkpoint_seconds`, and a finished run is reported as finished rather
+than recomputed. A folder without summary.json is an unfinished run.
 
 Devices: the seeds are spread over `devices` (default all local devices; see `qdjax.runner`).
 Checkpoints hold the real seeds only, gathered on the host, and are padded and re-sharded when
