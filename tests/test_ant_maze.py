@@ -26,10 +26,11 @@ DEG = math.pi / 180
 # (leg, direction of its hip link in the plane, ankle axis, ankle range in degrees): gym's ant.
 LEGS = {1: ((1, 1), (-1, 1, 0), (30, 70)), 2: ((-1, 1), (1, 1, 0), (-70, -30)),
         3: ((-1, -1), (-1, 1, 0), (-70, -30)), 4: ((1, -1), (1, 1, 0), (30, 70))}
-# The walls' footprints (x range, y range) from SPEC §3: 0.6 thick, 4 high, their ends closed.
+# The walls' footprints (x range, y range): 0.6 thick, 4 high; the border's corners closed, the
+# inner walls ending at their end points as in the original (AUDIT #32: a 2.7 m gap at x = -15).
 WALLS = [((-30.3, 40.3), (-30.3, -29.7)), ((-30.3, 40.3), (39.7, 40.3)), ((-30.3, -29.7), (-30.3, 40.3)),
-         ((39.7, 40.3), (-30.3, 40.3)), ((-15.3, -14.7), (2.7, 37.3)), ((-16.3, 10.3), (-15.3, -14.7)),
-         ((9.7, 10.3), (-30.3, 0.3))]
+         ((39.7, 40.3), (-30.3, 40.3)), ((-15.3, -14.7), (3.0, 37.0)), ((-16.0, 10.0), (-15.3, -14.7)),
+         ((9.7, 10.3), (-30.0, 0.0))]
 
 
 @pytest.fixture(scope="module")
@@ -107,6 +108,24 @@ def test_masses_are_the_originals_without_the_monster(model):
     vol = lambda length: math.pi * r * r * length + 4 / 3 * math.pi * r**3
     assert legs[2] / legs[0] == pytest.approx(vol(0.4 * math.sqrt(2)) / vol(0.2 * math.sqrt(2)), rel=1e-9)
     assert legs[0] == pytest.approx(legs[1], rel=1e-12)
+
+
+def test_torso_body_mass_sits_in_the_torso(model):
+    """AUDIT #32: the original's head has density 0.01 against the torso's 5, two spheres of one
+    volume: the torso body's centre of mass and inertia from those densities, by hand."""
+    torso = gid(model, mujoco.mjtObj.mjOBJ_BODY, "torso")
+    m_torso, m_head = 14.91 * 5 / 5.01, 14.91 * 0.01 / 5.01
+    assert m_head == pytest.approx(0.02976, abs=1e-5)
+    head = np.array([0.4, 0.0, 0.25])
+    com = m_head * head / 14.91
+    np.testing.assert_allclose(model.body_ipos[torso], com, atol=1e-9)
+    assert com[0] == pytest.approx(0.0008, abs=1e-4)
+    # The trace of the inertia about the centre of mass: each sphere's 3 * 2/5 m r^2, plus the
+    # parallel-axis terms 2 m |d|^2 (the trace is invariant under MuJoCo's diagonalisation).
+    r = 0.25
+    trace = 3 * 0.4 * (m_torso + m_head) * r * r + 2 * m_torso * com @ com + 2 * m_head * (head - com) @ (head - com)
+    assert model.body_inertia[torso].sum() == pytest.approx(trace, rel=1e-9)
+    assert model.body_inertia[torso].max() < 0.4  # not the 1.20 of a head weighing half
 
 
 def test_torso_head_and_legs_geometry(model):
@@ -290,10 +309,14 @@ def test_background_walls_floor_and_reward_areas(env):
         for x, y in ((0, 20), (-14, 20), (-16, 20), (0, -14), (11, -20), (9, -20), (-28.5, 0), (0, 38.5)):
             np.testing.assert_allclose(at(x, y), (1, 1, 1), atol=1e-6)  # the floor, white up to the walls
         # Walls grey to black: 0.6 m thick, they cover about half a pixel of a 64-px frame.
-        for x, y in ((-15, 20), (0, -15), (-15, -15), (10, -20), (10, -0.1)):
+        for x, y in ((-15, 20), (0, -15), (-15, -15), (10, -20), (10, -1.0)):
             assert at(x, y).max() <= wall_max + 1e-6 and np.ptp(at(x, y)) < 1e-6, (size, x, y, at(x, y))
         for x, y in ((-30, 0), (40, 0), (0, 40), (0, -29.99)):  # the border: its inner half is in the frame
             assert at(x, y).max() <= border_max + 1e-6, (size, x, y, at(x, y))
+    # The inner walls end at their end points (AUDIT #32): floor just past them, at 0.25 m pixels.
+    img, pixel = env.background_image(280), 0.25
+    for x, y in ((-15.1, 37.2), (-15.1, 2.8), (-16.2, -15.1)):
+        np.testing.assert_allclose(img[int((40 - y) / pixel), int((x + 30) / pixel)], (1, 1, 1), atol=1e-6)
 
 
 # --------------------------------------------------------------------------------------------

@@ -3,11 +3,13 @@
 This module owns the model (our own MJCF of the authors' `ant_obstaclesbig2.xml` from the facts
 in ../shared/AUDIT.md and SPEC §3: RK4, dt 0.005, 5 physics steps per env step; gym's ant with a
 sphere torso r 0.25, since MJX has no ellipsoid-box collision, and a head sphere r 0.25 at
-(0.4, 0, 0.25); explicit masses, 41.45 kg in all, torso + head 14.91 kg, the legs sharing the rest
-in proportion to their capsules' volumes, instead of the original's invisible 25.7-tonne
+(0.4, 0, 0.25); explicit masses, 41.45 kg in all, torso + head 14.91 kg split by the original's
+densities 5 and 0.01 (the head weighs 0.03 kg, AUDIT #32), the legs sharing the rest in
+proportion to their capsules' volumes, instead of the original's invisible 25.7-tonne
 "monster" and `settotalmass`; hips +-30 deg, ankles [30, 70] / [-70, -30] deg, joint damping and
 armature 1, 8 motors of gear 150 with controls in [-1, 1]; friction (1, 0.5, 0.5), margin 0.01;
-border walls at x, y = -30 and 40 and three inner walls, 0.6 thick and 4 high; every ant geom
+border walls at x, y = -30 and 40 (closed at the corners) and three inner walls ending at their
+end points, 0.6 thick and 4 high; every ant geom
 collides with the floor and the walls, never with itself) and the task: the torso starts at
 (-25, -25, 0.6) with the joints at 0 (outside the ankles' ranges, as gym's ant: the limits push
 them in); inputs qpos (15) + qvel (14) with qpos[:2] replaced by (xy - 5) / 70; the
@@ -57,6 +59,10 @@ WALL_SEGMENTS = np.array(
 REWARD_CENTERS = np.array([[35.0, -25.0], [-25.0, 35.0]], np.float32)
 REWARD_RADII = np.array([3.0, 3.0], np.float32)
 ANT_MASS, TORSO_MASS = 41.45, 14.91  # the original's ant and its torso body (torso + head)
+# The original gives the head sphere density 0.01 against the torso's 5 (two spheres of one
+# volume), so the torso body's mass sits almost all in the torso: the head weighs ~0.03 kg.
+TORSO_DENSITY, HEAD_DENSITY = 5.0, 0.01
+N_BORDER_WALLS = 4  # WALL_SEGMENTS' first four; only they extend past their end points
 LEG_RADIUS = 0.08
 # gym's ant legs: (direction in the xy plane, ankle axis, ankle range in degrees). Each leg is
 # a hip link (on the torso, no joint), a thigh after the hip joint and a shin after the ankle.
@@ -72,7 +78,7 @@ def _capsule_volume(length: float) -> float:
 def model_xml(solver_iterations: int = 100, ls_iterations: int = 50) -> str:
     """The MJCF of the ant and the maze. The legs share the ant's mass less the torso's in
     proportion to their capsules' volumes (the original's uniform density); the torso and the
-    head, two spheres alike, share the torso's."""
+    head, two spheres alike, share the torso's by their densities."""
     hip, shin = 0.2 * np.sqrt(2), 0.4 * np.sqrt(2)
     per_volume = (ANT_MASS - TORSO_MASS) / (4 * (2 * _capsule_volume(hip) + _capsule_volume(shin)))
     m_hip, m_shin = per_volume * _capsule_volume(hip), per_volume * _capsule_volume(shin)
@@ -93,15 +99,14 @@ def model_xml(solver_iterations: int = 100, ls_iterations: int = 50) -> str:
       </body>""")
     walls = []
     for k, (x1, y1, x2, y2) in enumerate(WALL_SEGMENTS):
-        # Boxes extend half a thickness past their end points, closing the corners.
-        hx = abs(x2 - x1) / 2 + WALL_HALF_WIDTH
-        hy = abs(y2 - y1) / 2 + WALL_HALF_WIDTH
+        hx, hy = _wall_half_extents(k, x1, y1, x2, y2)
         walls.append(f'    <geom name="wall_{k}" type="box" pos="{(x1 + x2) / 2:g} {(y1 + y2) / 2:g} {WALL_HEIGHT / 2:g}" '
                      f'size="{hx:g} {hy:g} {WALL_HEIGHT / 2:g}" conaffinity="1" rgba="0.4 0.4 0.4 1"/>')
     goals = [f'    <geom name="goal_{k}" type="box" pos="{x:g} {y:g} 3" size="0.5 0.5 0.5" contype="0" '
              f'conaffinity="0" rgba="1 0 0 1"/>' for k, (x, y) in enumerate(REWARD_CENTERS)]
     motors = "\n".join(f'    <motor joint="{j}" gear="150" ctrllimited="true" ctrlrange="-1 1"/>' for j in ACTUATED)
-    half_torso = TORSO_MASS / 2
+    torso_mass = TORSO_MASS * TORSO_DENSITY / (TORSO_DENSITY + HEAD_DENSITY)
+    head_mass = TORSO_MASS * HEAD_DENSITY / (TORSO_DENSITY + HEAD_DENSITY)
     return f"""<mujoco model="ant_maze">
   <compiler angle="degree" inertiafromgeom="true"/>
   <option integrator="RK4" timestep="{TIMESTEP}" iterations="{solver_iterations}" ls_iterations="{ls_iterations}"/>
@@ -118,8 +123,8 @@ def model_xml(solver_iterations: int = 100, ls_iterations: int = 50) -> str:
 {chr(10).join(goals)}
     <body name="torso" pos="{START[0]:g} {START[1]:g} {START[2]:g}">
       <freejoint name="root"/>
-      <geom name="torso_geom" type="sphere" size="0.25" mass="{half_torso:.12g}"/>
-      <geom name="head_geom" type="sphere" size="0.25" pos="0.4 0 0.25" mass="{half_torso:.12g}"/>{''.join(legs)}
+      <geom name="torso_geom" type="sphere" size="0.25" mass="{torso_mass:.12g}"/>
+      <geom name="head_geom" type="sphere" size="0.25" pos="0.4 0 0.25" mass="{head_mass:.12g}"/>{''.join(legs)}
     </body>
   </worldbody>
   <actuator>
@@ -129,12 +134,23 @@ def model_xml(solver_iterations: int = 100, ls_iterations: int = 50) -> str:
 """
 
 
+def _wall_half_extents(k: int, x1: float, y1: float, x2: float, y2: float) -> tuple[float, float]:
+    """Half extents (x, y) of wall k's box. The border walls extend half a thickness past their
+    end points, closing the corners; the inner walls end at their end points, as the original's
+    (so the gap between the x = -15 wall and the border at y = 40 is 2.7 m)."""
+    over = WALL_HALF_WIDTH if k < N_BORDER_WALLS else 0.0
+    along_x = abs(x2 - x1) >= abs(y2 - y1)
+    hx = abs(x2 - x1) / 2 + (over if along_x else WALL_HALF_WIDTH)
+    hy = abs(y2 - y1) / 2 + (WALL_HALF_WIDTH if along_x else over)
+    return float(hx), float(hy)
+
+
 def maze_walls() -> Walls:
-    """The walls' footprints in the plane, for frames: the model's boxes, which extend half a
-    thickness past the segments' end points."""
+    """The walls' footprints in the plane, for frames: the model's boxes."""
     seg = WALL_SEGMENTS.reshape(-1, 2, 2)
     unit = (seg[:, 1] - seg[:, 0]) / np.linalg.norm(seg[:, 1] - seg[:, 0], axis=-1, keepdims=True)
-    ends = np.stack([seg[:, 0] - WALL_HALF_WIDTH * unit, seg[:, 1] + WALL_HALF_WIDTH * unit], 1)
+    over = np.where(np.arange(len(seg)) < N_BORDER_WALLS, WALL_HALF_WIDTH, 0.0)[:, None]
+    ends = np.stack([seg[:, 0] - over * unit, seg[:, 1] + over * unit], 1)
     return walls_from_segments(ends.reshape(-1, 4), WALL_HALF_WIDTH)
 
 
