@@ -10,15 +10,17 @@
 # rollout kernels against the jnp path; #19: MJX env steps/s; #16: kernel counts, Kheperax beside
 # us, and command buffers.
 # Part 2. #19: the ant maze at 32,768 and at 15 seeds x 200 under vmap; #16: whole runs with the
-# fused kernels (QDJAX_FUSED=1): an NS generation and NS 500k on HardMaze, SERENE 500k at E = 1,
+# fused kernels (on by default on a GPU): an NS generation and NS 500k on HardMaze, SERENE 500k at E = 1,
 # STAX on Curling for as long as it lasts.
+# Part f (#30 items 1-2, first): the fused kernels by default on jax 0.11 -- each kernel's
+# lowering, speed and distribution check, then NS and SERENE on HardMaze and Kheperax beside us.
 # Part p: what resolves the most issues per device second, for a session with little device time
 # left: #15's and #17's rows, then all of #19's, then #16's kernels.
 set -u
 OUT=${OUT:?set OUT to the folder for the results}
 R=${RESULTS:-/tmp/gpu_results}
 PART=${1:-1}
-case "$PART" in 1|2|p) ;; *) echo "gpu_pending.sh: part '$PART' is none of 1, 2, p" >&2; exit 2 ;; esac
+case "$PART" in 1|2|p|f) ;; *) echo "gpu_pending.sh: part '$PART' is none of 1, 2, p, f" >&2; exit 2 ;; esac
 L=$OUT/log.txt
 mkdir -p "$R"
 pack() { tar -cf "$OUT/.results.tar" -C "$R" . && mv "$OUT/.results.tar" "$OUT/results.tar"; }
@@ -39,10 +41,16 @@ antmaze_large() {
 case "$PART" in
   2)
     antmaze_large
-    step 90 env QDJAX_FUSED=1 python3 benchmarks/throughput.py --env hardmaze --batches "" --generation-steps 10 --full-run 500000 --full-run-algos ns --out "$R/fused_ns.json"
-    step 100 env QDJAX_FUSED=1 python3 benchmarks/throughput.py --env hardmaze --batches "" --generation-steps 0 --full-run 500000 --full-run-algos serene --out "$R/fused_serene.json"
+    step 90 python3 benchmarks/throughput.py --env hardmaze --batches "" --generation-steps 10 --full-run 500000 --full-run-algos ns --out "$R/fused_ns.json"
+    step 100 python3 benchmarks/throughput.py --env hardmaze --batches "" --generation-steps 0 --full-run 500000 --full-run-algos serene --out "$R/fused_serene.json"
     # its compile alone took 90 s on an H200 (README): a time limit of 120 s leaves steps to time
-    step 170 env QDJAX_FUSED=1 python3 benchmarks/stax_run.py --work /tmp/stax_work --time-limit 120 --out "$R/fused_stax_curling.json"
+    step 170 python3 benchmarks/stax_run.py --work /tmp/stax_work --time-limit 120 --out "$R/fused_stax_curling.json"
+    ;;
+  f)
+    step 240 python3 benchmarks/kernels.py --envs hardmaze,collectball,billiard,curling --batches 200,32768 --no-sweep --repeats 3 --out "$R/kernels.json"
+    step 110 python3 benchmarks/throughput.py --env hardmaze --batches "" --generation-steps 10 --full-run 500000 --full-run-algos ns --out "$R/fused_ns.json"
+    step 90 python3 benchmarks/peers.py --fused --batches 200,32768 --repeats 3 --out "$R/peers.json"
+    step 100 python3 benchmarks/throughput.py --env hardmaze --batches "" --generation-steps 0 --full-run 500000 --full-run-algos serene --out "$R/fused_serene.json"
     ;;
   p)
     sig; scaling; mjx; antmaze_large; kernels

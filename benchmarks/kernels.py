@@ -3,7 +3,8 @@
 Default mode, `time`: for each env of --envs (default curling,hardmaze,collectball,billiard) and each
 batch, the median of --repeats calls (after compiling) of the jnp rollout (unroll = the env's
 accelerator_unroll on an accelerator, 1 on the CPU) and of the fused Pallas kernel; their
-agreement: the fraction of final positions within 1 world unit (the table's: 0.01 of its 3
+agreement: the energy distance of the final positions of 1,000 genomes (fused against jnp) beside
+the noise floor of two independent sets of genomes, and bitwise equality in interpret mode; the fraction of final positions within 1 world unit (the table's: 0.01 of its 3
 units) over the whole episode (chaos makes long trajectories drift apart under different float
 rounding), and the largest position difference (final and sampled, world units) and the
 fraction of equal rewards and areas over a short episode (rewards: CollectBall's balls
@@ -50,6 +51,7 @@ from envs import kernels  # noqa: E402
 from envs.base import accelerator_unroll, evaluate  # noqa: E402
 from qdjax.genome import random_genomes  # noqa: E402
 from qdjax.run import device_name  # noqa: E402
+from qdjax.stats import energy_distance  # noqa: E402
 
 #: Per env, world units per descriptor unit (HardMaze's and CollectBall's descriptors are
 #: positions / 600; Curling's is the ball's position) and the final distance that counts as agreeing.
@@ -93,6 +95,30 @@ def header(mode: str, a) -> dict:
 
 def fused_fn(env, indices, interpret: bool, **kw):
     return jax.jit(lambda g: kernels.fused_rollout(env, g, indices, interpret=interpret, **kw))
+
+
+def distribution_row(a, env, name: str, jnp_fn, final, world: float) -> dict:
+    """The kernel's contract off the interpreter: its final positions of --dist-genomes genomes
+    against the jnp rollout's, as an energy distance (world units), beside the noise floor (the
+    same distance between the jnp rollout's outcomes of two independent sets of genomes). In
+    interpret mode (the CPU) the contract is bitwise: `bitwise` says whether every final position
+    is equal."""
+    n = a.dist_genomes
+    row = {"env": name, "distribution": True, "genomes": n, "episode_length": env.episode_length}
+    g1 = random_genomes(jax.random.key(1), n, env.controller.genome_size)
+    g2 = random_genomes(jax.random.key(2), n, env.controller.genome_size)
+    try:
+        ref1 = np.asarray(jnp_fn(g1).descriptor) * world
+        ref2 = np.asarray(jnp_fn(g2).descriptor) * world
+        got = np.asarray(fused_fn(env, final, a.interpret)(g1).descriptor) * world
+        row.update(energy_distance=energy_distance(got, ref1), noise_floor=energy_distance(ref2, ref1),
+                   bitwise=bool(np.array_equal(got.view(np.uint32) if got.dtype == np.float32 else got,
+                                               ref1.view(np.uint32) if ref1.dtype == np.float32 else ref1)))
+        row["within_floor"] = bool(row["energy_distance"] <= row["noise_floor"])
+    except Exception as e:  # noqa: BLE001 - recorded, as a failed lowering is
+        row["fused_error"] = error_text(e, 600)
+        print(f"distribution {name}: {row['fused_error']}", file=sys.stderr)
+    return row
 
 
 def time_mode(a):
@@ -145,6 +171,7 @@ def time_env(a, w: Writer, name: str):
             row["fused_error"] = error_text(e, 600)
             w.error(f"fused {name} batch {b}", e)
         w.row(row)
+    w.row(distribution_row(a, env, name, jnp_fn, final, world))
     if a.interpret or not a.sweep:
         return
     # block and num_warps at the first batch (compiles are the cost: stop at --budget-s per env)
@@ -339,6 +366,8 @@ def main(argv=None):
     p.add_argument("--episode-length", type=int, default=0, help="time: the envs' horizon (0: each env's own)")
     p.add_argument("--short-length", type=int, default=100, help="time: the short episode of the max-diff check")
     p.add_argument("--interpret", action="store_true", help="time: Pallas interpret mode (any backend; slow)")
+    p.add_argument("--dist-genomes", type=int, default=1000,
+                   help="time: genomes of the distribution check (fused against jnp, energy distance)")
     p.add_argument("--no-sweep", dest="sweep", action="store_false", help="time: skip the block/num_warps sweep")
     p.add_argument("--budget-s", type=float, default=240.0, help="time: per env, the sweep starts no config after this")
     p.add_argument("--envs", default=None, help="comma-separated env names (time: those with a fused kernel, default "

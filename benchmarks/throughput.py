@@ -10,13 +10,14 @@ Prints a table and writes JSON (default benchmarks/results/throughput_<device>.j
   python benchmarks/throughput.py --batches 200,32768,65536 --full-run 500000   # on a GPU
   python benchmarks/throughput.py --generation-steps 10 --set unroll=4 --full-run 500000 --full-run-algos serene
 
-`--set key=value` applies to the generation and whole-run rows; XLA_FLAGS and QDJAX_FUSED (the
-fused kernels' switch), if set, are recorded. `--seeds S` runs each rollout row's batch under
+`--set key=value` applies to the generation and whole-run rows, `--env-set key=value` to the
+env of every row (`--env-set fused=false`: the jnp rollout on a GPU); XLA_FLAGS is recorded. `--seeds S` runs each rollout row's batch under
 vmap over S seeds, as a search's seeds are (`--batches ""` skips the rollout rows).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -81,10 +82,32 @@ def report(row):
     return row
 
 
+ENV_PARAMS: dict = {}  # --env-set, for every row's env
+
+
+def _value(text: str):
+    """An --env-set value: a bool, an int, a float, else the text."""
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def make_env(env_name: str):
+    """The env of a row, with --env-set's parameters (those the env has)."""
+    cls = envs.ENVIRONMENTS[env_name]
+    names = {f.name for f in dataclasses.fields(cls)}
+    return envs.make_env(env_name, **{k: v for k, v in ENV_PARAMS.items() if k in names})
+
+
 def rollout_rows(env_name: str, batches, unrolls, repeats: int, seeds: int = 1):
     """One row per unroll and batch, yielded as measured. With seeds > 1 the rollout of `batch`
     genomes runs under vmap over `seeds` (a search's seeds), and the rates count every seed."""
-    env = envs.make_env(env_name)
+    env = make_env(env_name)
     for unroll in unrolls:
         f = jax.jit(lambda g, u=unroll: evaluate(env, g, unroll=u).descriptor)
         if seeds > 1:
@@ -101,7 +124,7 @@ def rollout_rows(env_name: str, batches, unrolls, repeats: int, seeds: int = 1):
 
 def generation_row(env_name: str, budget: int, steps: int, repeats: int, settings: dict):
     """Mean time of one NS generation inside a compiled chunk of `steps` generations."""
-    env = envs.make_env(env_name)
+    env = make_env(env_name)
     algo = qdjax.algorithms.build("ns", env, budget, settings, from_text=True)
     runner = Runner(algo, [0], chunk_steps=steps)
     state, _ = runner.init()  # compiles the chunk too
@@ -120,7 +143,7 @@ def generation_row(env_name: str, budget: int, steps: int, repeats: int, setting
 
 
 def full_run_row(algo_name: str, env_name: str, budget: int, seeds: int, settings: dict):
-    env = envs.make_env(env_name)
+    env = make_env(env_name)
     t = time.perf_counter()
     algo = qdjax.algorithms.build(algo_name, env, budget, settings, from_text=True)
     runner = Runner(algo, list(range(seeds)))
@@ -149,13 +172,16 @@ def main(argv=None):
     p.add_argument("--full-run-seeds", default="1", help="comma-separated seed counts (seeds run under vmap)")
     p.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
                    help="algorithm setting for the generation and whole-run rows (repeatable)")
+    p.add_argument("--env-set", dest="env_settings", action="append", default=[], metavar="KEY=VALUE",
+                   help="environment parameter for every row, where the env has it (repeatable), e.g. fused=false")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
+    ENV_PARAMS.update({k: _value(v) for k, v in (item.split("=", 1) for item in a.env_settings)})
 
     device = device_name()
     xla_flags = os.environ.get("XLA_FLAGS", "")
-    fused = os.environ.get("QDJAX_FUSED", "")
-    print(f"device: {device}  jax {jax.__version__}  XLA_FLAGS={xla_flags!r}  QDJAX_FUSED={fused!r}")
+    print(f"device: {device}  jax {jax.__version__}  XLA_FLAGS={xla_flags!r}  (fused kernels by default on a GPU; "
+          f"--set env.fused=false for the jnp rollout)")
     print(f"{'kind':<14} {'env':<10} {'batch':>7} {'unroll':>6} {'ms/call':>10} {'evals/s':>12} {'env steps/s':>12}")
     env_names = sorted(envs.ENVIRONMENTS) if a.env == "all" else a.env.split(",")
     out = Path(a.out) if a.out else Path(__file__).parent / "results" / f"throughput_{jax.devices()[0].platform}.json"
@@ -166,7 +192,7 @@ def main(argv=None):
         # Rewritten after every row so that a run cut off by a time limit keeps what it measured.
         rows.extend(new_rows)
         out.write_text(json.dumps({"device": device, "jax": jax.__version__, "xla_flags": xla_flags,
-                                   "qdjax_fused": fused, "rows": rows}, indent=2))
+                                   "env_params": ENV_PARAMS, "rows": rows}, indent=2))
 
     if a.seeds < 1:
         p.error(f"--seeds={a.seeds}: must be >= 1")

@@ -220,9 +220,10 @@ def evaluate(env: Env, genomes, n_samples: int = 1, with_render: bool = False, u
     """Roll out a batch of genomes (B, genome_size) in one call; jit it or call it inside a jitted step.
 
     `fused` picks the fused Pallas rollout (`envs.kernels`): None (default) uses it on a GPU for
-    the default HardMaze, CollectBall, Curling or Billiard without a signature when QDJAX_FUSED=1; False never;
-    True whenever the env is supported (interpreted, slowly, off a GPU). Either way the result
-    is the same Rollout, to float rounding."""
+    the default HardMaze, CollectBall, Curling or Billiard without a signature, unless the env's
+    `fused` setting is false; False never; True whenever the env is supported (interpreted,
+    slowly, off a GPU). Either way the result is the same Rollout, to float rounding. On a GPU a
+    kernel that does not lower raises `envs.kernels.FusedKernelError`, naming the opt-out."""
     chex.assert_rank(genomes, 2)  # checked while tracing: a wrong shape names itself, not a scan error
     chex.assert_axis_dimension(genomes, 1, env.controller.genome_size)
     from envs import kernels  # imports envs.hardmaze, which imports this module
@@ -230,8 +231,10 @@ def evaluate(env: Env, genomes, n_samples: int = 1, with_render: bool = False, u
     if kernels.use_fused(env, fused, with_render, signature):
         if indices is None:
             indices = sample_indices(env.episode_length, n_samples, rounding)
-        return kernels.fused_rollout(env, genomes, indices, with_render=with_render,
-                                     interpret=jax.default_backend() != "gpu")
+        on_gpu = jax.default_backend() == "gpu"
+        if on_gpu:
+            kernels.check_lowers(env, int(genomes.shape[0]), tuple(int(i) for i in indices), bool(with_render))
+        return kernels.fused_rollout(env, genomes, indices, with_render=with_render, interpret=not on_gpu)
     return jax.vmap(lambda g: rollout(env, g, n_samples, with_render, unroll, rounding, indices, signature))(genomes)
 
 

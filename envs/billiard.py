@@ -56,6 +56,9 @@ class Billiard(Curling):
     skin: str = "box2d"
     arm: str = "kinematic"
     link_impacts: str = "free_link"
+    #: Roll out through the env's fused Pallas kernel on a GPU (`envs.kernels`); false: the jnp
+    #: rollout everywhere. Off a GPU the jnp rollout runs either way.
+    fused: bool = True
     table_base: ClassVar[table.TableParams] = BILLIARD_TABLE
     reward_centers: ClassVar[np.ndarray] = np.array([[-1.5, 1.5], [1.5, 1.5]], np.float32)
     reward_radii: ClassVar[np.ndarray] = np.array([0.4, 0.4], np.float32)

@@ -123,6 +123,9 @@ class CollectBall:
     #: fitted walls (`pixel`), or the exact disk / rays against the walls (`disk` / `exact`).
     collision: str = "pixel"
     lasers: str = "pixel"
+    #: Roll out through the env's fused Pallas kernel on a GPU (`envs.kernels`); false: the jnp
+    #: rollout everywhere. Off a GPU the jnp rollout runs either way.
+    fused: bool = True
     #: x, y, heading (its units: `heading_units`); the basket is the start position, so neither is
     #: a parameter.
     start: ClassVar[tuple[float, float, float]] = (100.0, 500.0, 45.0)

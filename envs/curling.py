@@ -39,6 +39,9 @@ class Curling:
     skin: str = "box2d"
     arm: str = "kinematic"
     link_impacts: str = "free_link"
+    #: Roll out through the env's fused Pallas kernel on a GPU (`envs.kernels`); false: the jnp
+    #: rollout everywhere. Off a GPU the jnp rollout runs either way.
+    fused: bool = True
     table_base: ClassVar[table.TableParams] = table.TableParams()
     controller: ClassVar[MLPController] = MLPController((6, 5, 5, 5, 2))
     descriptor_low: ClassVar[tuple[float, float]] = (-1.35, -1.35)

@@ -65,7 +65,19 @@ def check_choices(env, choices: dict[str, tuple[str, ...]]) -> None:
 
 
 def normalize_angle(a):
-    return jnp.mod(a + math.pi, 2 * math.pi) - math.pi
+    """a wrapped into [-pi, pi): jnp.mod's floored remainder, written in lax operations (see `sinc`)."""
+    trunc = jax.lax.rem(a + math.pi, 2 * math.pi)
+    return jnp.where(trunc < 0, trunc + 2 * math.pi, trunc) - math.pi
+
+
+def sinc(x):
+    """sin(pi x) / (pi x), 1 at x = 0: jnp.sinc's formula (bitwise its value on jax 0.10) in lax
+    operations. The fused kernels share this code, and jax.numpy's own functions change between
+    releases: jax 0.11's jnp.sinc negates a constant, which Pallas' Triton lowering cannot do."""
+    pi_x = x * math.pi
+    zero = x == 0
+    safe = jnp.where(zero, 1.0, pi_x)
+    return jnp.where(zero, 1.0, jnp.sin(safe) / safe)
 
 
 def drive(robot: Robot, pose: Pose, d_left, d_right) -> Pose:
@@ -78,8 +90,8 @@ def drive(robot: Robot, pose: Pose, d_left, d_right) -> Pose:
     # libfastsim: r = dl/alpha + w/2, local step ((cos a - 1) r, sin a r), rotated by theta - pi/2.
     # With sin^2 and sinc the same expression has no 0/0 at alpha = 0 (straight line).
     s_half = jnp.sin(0.5 * alpha)
-    local_x = -s_half * dl * jnp.sinc(alpha / (2 * math.pi)) - w * s_half * s_half
-    local_y = dl * jnp.sinc(alpha / math.pi) + 0.5 * w * jnp.sin(alpha)
+    local_x = -s_half * dl * sinc(alpha / (2 * math.pi)) - w * s_half * s_half
+    local_y = dl * sinc(alpha / math.pi) + 0.5 * w * jnp.sin(alpha)
     c, s = jnp.cos(pose.theta), jnp.sin(pose.theta)
     return Pose(
         x=pose.x + s * local_x + c * local_y,

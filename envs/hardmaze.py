@@ -90,6 +90,9 @@ class HardMaze:
     #: 5-5-2 with per-neuron biases, sigmoid then tanh, output x 5, zero after its action-length
     #: gene (genome 43; `envs.controllers.TaxonsMLP`).
     controller_kind: str = "serene"
+    #: Roll out through the env's fused Pallas kernel on a GPU (`envs.kernels`); false: the jnp
+    #: rollout everywhere. Off a GPU the jnp rollout runs either way.
+    fused: bool = True
 
     robot: ClassVar[fastsim.Robot] = fastsim.Robot()
     descriptor_low: ClassVar[tuple[float, float]] = (0.0, 0.0)

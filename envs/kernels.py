@@ -22,7 +22,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import os
 from typing import Any, ClassVar, Protocol
 
 import jax
@@ -33,11 +32,6 @@ from envs import fastsim
 from envs.base import Rollout
 from envs.controllers import MLPController
 
-#: The environment variable that turns the automatic choice of the fused kernel on, on a GPU
-#: ("1"). Off by default until a GPU run has checked the kernels' compilation, agreement and speed
-#: (`benchmarks/kernels.py`): none has run on a GPU yet, and a kernel that fails to lower there
-#: would stop every run of its env.
-ENV_SWITCH = "QDJAX_FUSED"
 #: The range of `default_block` (genomes per program; Triton tensors have power-of-two sizes).
 _MIN_BLOCK, _MAX_BLOCK = 16, 128
 
@@ -72,15 +66,41 @@ def supported(env) -> bool:
 
 def use_fused(env, fused: bool | None = None, with_render: bool = False, signature=None) -> bool:
     """Whether `envs.base.evaluate` runs the fused kernel. `fused=None` (the default): on a GPU
-    backend, for a supported env without a signature, when the environment variable QDJAX_FUSED
-    is "1" (not yet by default: see `ENV_SWITCH`); `fused=False`: never; `fused=True`: whenever
-    the env is supported and no signature is asked for (off a GPU the kernel then runs in Pallas
-    interpret mode, slow: for tests). Render states (`with_render`) come out of every kernel."""
+    backend, for a supported env whose `fused` setting is true (the default) and no signature;
+    `fused=False`: never; `fused=True`: whenever the env is supported and no signature is asked
+    for (off a GPU the kernel then runs in Pallas interpret mode, slow: for tests). Render states
+    (`with_render`) come out of every kernel. The choice never changes the algorithm: the kernels
+    follow the jnp rollout bitwise in interpret mode, and to float rounding on a GPU."""
     if fused is False or signature is not None or not supported(env):
         return False
     if fused is True:
         return True
-    return jax.default_backend() == "gpu" and os.environ.get(ENV_SWITCH, "0") == "1"
+    return bool(getattr(env, "fused", True)) and jax.default_backend() == "gpu"
+
+
+class FusedKernelError(RuntimeError):
+    """A fused kernel that does not lower on this jax and GPU; the message names the env and the
+    setting that runs the jnp rollout instead."""
+
+
+@functools.lru_cache(maxsize=64)
+def check_lowers(env, batch: int, indices: tuple[int, ...], with_render: bool, platform: str | None = None) -> None:
+    """Lower `env`'s fused rollout for this batch on the default backend once (cached per env and
+    shape): a Triton lowering rule that fails raises `FusedKernelError` naming the env and the
+    opt-out, instead of a traceback from deep inside Pallas, and never falls back silently. It
+    catches what fails while lowering (an operation without a rule, jax 0.11's `neg` of a
+    constant), not a failure of the Triton compiler itself, which surfaces when the step compiles.
+    `platform` lowers for another platform than the default backend's ("cuda" on a CPU: tests)."""
+    spec = jax.ShapeDtypeStruct((batch, env.controller.genome_size), jnp.float32)
+    platforms = {"lowering_platforms": (platform,)} if platform else {}
+    try:
+        jax.jit(lambda g: fused_rollout(env, g, indices, with_render=with_render)).trace(spec).lower(**platforms)
+    except Exception as e:  # any lowering failure: reported with the way out
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise FusedKernelError(
+            f"the fused {env.name} rollout does not lower on this GPU with jax {jax.__version__} "
+            f"({type(e).__name__}: {first[:300]}); set env.fused=false (--set env.fused=false, or "
+            f"make_env({env.name!r}, fused=False)) to run the jnp rollout") from e
 
 
 def default_block(batch: int) -> int:
@@ -403,6 +423,47 @@ def triton_module(fn, *args) -> tuple[str, dict]:
     with context:  # the module travels serialised (MLIR bytecode); printed, another Triton parses it
         text = str(ir.Module.parse(ir.StringAttr(config["ir"]).value_bytes))
     return text, params
+
+
+#: The jax.numpy functions a kernel may call. jax.numpy's functions are jitted sub-programs whose
+#: operations change between jax releases, and Pallas lowers each to Triton anew: these two lowered
+#: and ran on the GPU machine's jax 0.11.2 (Curling's kernel, 2026-12-22), while jnp.sinc did not
+#: (its 0.11 form negates a constant). Anything else is written in lax operations.
+LOWERED_JNP = frozenset({"clip", "_where"})
+#: Primitives whose Triton rules accept a constant operand: the others read its MLIR type.
+_TAKES_CONSTANTS = frozenset({"broadcast_in_dim", "convert_element_type"})
+
+
+def lowering_hazards(fn, *args) -> list[str]:
+    """What in the Pallas kernel(s) of `fn(*args)` is known to break Triton lowering on some jax
+    release while lowering on this one: a jax.numpy function outside `LOWERED_JNP`, or an
+    operation of one operand applied to a constant (jax 0.11's `neg` rule fails on one). Empty
+    when none. `lower(lowering_platforms=("cuda",))` checks the rules of the jax installed; this
+    check stands in for the releases that are not."""
+    from jax._src import core as jcore
+
+    found: list[str] = []
+
+    def walk(jaxpr, in_kernel: bool, where: str):
+        for eqn in jaxpr.eqns:
+            name = eqn.primitive.name
+            inner = in_kernel or name == "pallas_call"
+            if in_kernel and name in ("pjit", "jit"):
+                fun = str(eqn.params.get("name", "?"))
+                if fun not in LOWERED_JNP:
+                    found.append(f"jax.numpy's {fun} in {where} (not known to lower on every jax release)")
+            if (in_kernel and len(eqn.invars) == 1 and isinstance(eqn.invars[0], jcore.Literal)
+                    and name not in _TAKES_CONSTANTS):
+                found.append(f"{name} of the constant {eqn.invars[0].val} in {where}")
+            for value in eqn.params.values():
+                for sub in value if isinstance(value, (tuple, list)) else (value,):
+                    if isinstance(sub, jcore.ClosedJaxpr):
+                        sub = sub.jaxpr
+                    if isinstance(sub, jcore.Jaxpr):
+                        walk(sub, inner, f"{where}/{name}" if in_kernel else name)
+
+    walk(jax.make_jaxpr(fn)(*args).jaxpr, False, "")
+    return sorted(set(found))
 
 
 def fused_rollout(env, genomes, indices: tuple[int, ...], **kwargs) -> Rollout:

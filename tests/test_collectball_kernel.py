@@ -298,10 +298,8 @@ def test_evaluate_dispatches_collectball_to_its_kernel(monkeypatch):
 
 def test_evaluate_picks_the_kernel_only_where_it_applies(monkeypatch):
     ball = make_env("collectball")
-    monkeypatch.delenv(kernels.ENV_SWITCH, raising=False)
-    assert kernels.supported(ball) and not kernels.use_fused(ball)  # opt-in until checked on a GPU
-    monkeypatch.setenv(kernels.ENV_SWITCH, "1")
-    assert kernels.use_fused(ball) == (jax.default_backend() == "gpu")
+    assert kernels.supported(ball) and kernels.use_fused(ball) == (jax.default_backend() == "gpu")
+    assert not kernels.use_fused(make_env("collectball", fused=False))
     assert kernels.use_fused(ball, fused=True) and not kernels.use_fused(ball, fused=False)
     assert kernels.use_fused(ball, fused=True, with_render=True)
     assert not kernels.use_fused(ball, fused=True, signature=object())
@@ -317,5 +315,3 @@ def test_evaluate_picks_the_kernel_only_where_it_applies(monkeypatch):
         assert not kernels.use_fused(other, fused=True)
     with pytest.raises(ValueError, match="supports CollectBall"):
         kc.collectball_rollout_pallas(others[0], jnp.zeros((2, GENES)), (0,))
-    monkeypatch.setenv(kernels.ENV_SWITCH, "0")
-    assert not kernels.use_fused(ball)

@@ -147,10 +147,8 @@ def test_evaluate_runs_the_kernel_when_asked():
 def test_evaluate_picks_the_kernel_only_where_it_applies(monkeypatch):
     maze = make_env("hardmaze")
     on_gpu = jax.default_backend() == "gpu"
-    monkeypatch.delenv(kernels.ENV_SWITCH, raising=False)
-    assert not kernels.use_fused(maze)  # opt-in until a GPU run has checked the kernels
-    monkeypatch.setenv(kernels.ENV_SWITCH, "1")
-    assert kernels.use_fused(maze) == on_gpu
+    assert kernels.use_fused(maze) == on_gpu  # by default on a GPU only
+    assert not kernels.use_fused(make_env("hardmaze", fused=False))
     assert kernels.use_fused(maze, fused=True) and not kernels.use_fused(maze, fused=False)
     assert kernels.use_fused(maze, fused=True, with_render=True)
     assert not kernels.use_fused(maze, fused=True, signature=object())
@@ -159,8 +157,6 @@ def test_evaluate_picks_the_kernel_only_where_it_applies(monkeypatch):
         assert not kernels.use_fused(other, fused=True)
     with pytest.raises(ValueError, match="supports HardMaze"):
         kernels.hardmaze_rollout_pallas(make_env("hardmaze", collision="disk"), jnp.zeros((2, GENES)), (0,))
-    monkeypatch.setenv(kernels.ENV_SWITCH, "0")
-    assert not kernels.use_fused(maze)
 
 
 def test_default_block_spreads_small_batches():

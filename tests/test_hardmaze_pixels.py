@@ -19,6 +19,7 @@ from conftest import shared_file
 from envs import evaluate, fastsim, make_env, sample_indices
 from envs.geometry import rasterize, read_pbm
 from envs.hardmaze import MazeState
+from qdjax.stats import energy_distance
 
 SCALE = np.float32(200) / np.float32(600)  # libfastsim's _fx = w / real_w, in float
 R2 = math.sqrt(2.0)
@@ -310,9 +311,6 @@ def reference():
     return dict(np.load(shared_file("original_outcomes/hardmaze.npz")))
 
 
-def _energy_distance(a, b):
-    md = lambda x, y: np.linalg.norm(x[:, None] - y[None], axis=-1).mean()  # noqa: E731
-    return 2 * md(a, b) - md(a, a) - md(b, b)
 
 
 def _occupancy(p, bins=50):
@@ -348,9 +346,9 @@ def test_matches_original_rollouts(reference, settings, within, energy, tv, poin
     final, pts = np.asarray(out.descriptor), np.asarray(out.points)
     ref_final, ref_pts = reference["final"], reference["points"]
     frac = np.mean(np.max(np.abs(final - ref_final), axis=1) < 1 / 50)
-    ed = _energy_distance(final, ref_final)
+    ed = energy_distance(final, ref_final)
     tv_dist = 0.5 * np.abs(_occupancy(final) - _occupancy(ref_final)).sum()
-    ed_pts = max(_energy_distance(pts[:, k], ref_pts[:, k]) for k in range(10))
+    ed_pts = max(energy_distance(pts[:, k], ref_pts[:, k]) for k in range(10))
     assert frac >= within and ed <= energy and tv_dist <= tv and ed_pts <= points, (frac, ed, tv_dist, ed_pts)
     np.testing.assert_array_equal(np.asarray(out.steps), reference["steps"])
 

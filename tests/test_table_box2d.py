@@ -14,6 +14,7 @@ import pytest
 from conftest import shared_file
 
 from envs import evaluate, make_env, table
+from qdjax.stats import energy_distance
 
 DT = 1.0 / 60.0
 R, SKIN = 0.15, 0.01
@@ -160,9 +161,6 @@ def test_ball_pinned_between_link_and_wall_is_held_by_friction():
     assert float(slid.ball[1]) < -0.5
 
 
-def _energy_distance(x, y):
-    md = lambda a, b: np.sqrt(((a[:, None] - b[None]) ** 2).sum(-1)).mean()
-    return 2 * md(x, y) - md(x, x) - md(y, y)
 
 
 def test_curling_outcomes_against_the_authors_box2d():
@@ -192,4 +190,4 @@ def test_curling_outcomes_against_the_authors_box2d():
         assert abs(z) < 2.58, (name, a, b, z)
     at_start = lambda f: (np.linalg.norm(f - [-0.5, 0.2], axis=1) < 1e-3).mean()
     assert abs(at_start(ours) - at_start(theirs)) < 0.01
-    assert _energy_distance(ours, theirs) < 0.022
+    assert energy_distance(ours, theirs) < 0.022
