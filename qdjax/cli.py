@@ -55,8 +55,16 @@ def _parser() -> argparse.ArgumentParser:
                     "--distributed; or detected, when srun / mpirun started several tasks): cell i runs on process\n"
                     "i % N, with the seeds sharded over that process's local devices; each process writes only its\n"
                     "cells' folders, and process 0 writes the report once every cell is done (README: Many hosts).")
-    x.add_argument("spec", help="the spec file (TOML, or JSON for a .json file)")
-    x.add_argument("--out", required=True, help="experiment folder: one run folder per cell, and the report")
+    x.add_argument("spec", nargs="?", help="the spec file (TOML, or JSON for a .json file), or thesis:<chapter> "
+                   "for a chapter of the thesis (--list names them)")
+    x.add_argument("--list", action="store_true", help="list the thesis's chapters shipped as specs, and exit")
+    x.add_argument("--out", help="experiment folder: one run folder per cell, and the report")
+    x.add_argument("--seeds", type=int, default=None, help="seeds per cell instead of the spec's (a smaller run)")
+    x.add_argument("--budget-scale", type=float, default=1.0, metavar="X",
+                   help="multiply every cell's budget by X (e.g. 0.04 for 20,000 of 500,000); the report says so")
+    x.add_argument("--only", default=None, metavar="PATTERNS",
+                   help="run only the cells whose folder name matches one of these comma-separated shell patterns "
+                        "(e.g. 'ns__*,serene__hardmaze')")
     x.add_argument("--overwrite", action="store_true", help="replace the cells' results in non-empty folders")
     x.add_argument("--resume", action="store_true", help="continue each cell from its checkpoint (finished cells "
                    "are kept, unstarted ones start); any process and device count")
@@ -70,6 +78,9 @@ def _parser() -> argparse.ArgumentParser:
     x.add_argument("--wait", type=float, default=None, metavar="SECONDS",
                    help="longest wait for the other processes' cells (default a week)")
     _run_options(x)
+    rep = sub.add_parser("report", help="rewrite an experiment's report from its folders (report.md, PNGs)")
+    rep.add_argument("out", help="the experiment folder (holding report.json or experiment.json and the cells)")
+    rep.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     return p
 
 
@@ -138,7 +149,14 @@ def _experiment(args) -> int:
     from qdjax import experiment, spec
     from qdjax.run import use_compile_cache
 
-    plan = spec.load(args.spec)
+    if args.list:
+        for name, path in spec.thesis_specs().items():
+            raw = spec.read(path)
+            print(f"  thesis:{name:<12} {raw.get('title', '')}")
+        return 0
+    if args.spec is None or args.out is None:
+        raise ValueError("qdjax experiment needs SPEC and --out DIR (or --list)")
+    plan = spec.load(args.spec, seeds=args.seeds, budget_scale=args.budget_scale, only=args.only)
     if args.chunk is not None and args.chunk < 1:
         raise ValueError(f"--chunk={args.chunk} is invalid: must be >= 1")
     if args.overwrite and args.resume:
@@ -181,6 +199,12 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.command == "experiment":
             return _experiment(args)
+        if args.command == "report":
+            from qdjax import report as report_lib
+
+            written = report_lib.rewrite(args.out, plots=not args.no_plots)
+            print(f"report in {args.out}/ ({', '.join(written['files'])})")
+            return 0
         algorithms.resolve(args.algo)
         settings, env_params = split_settings(args.algo, args.env, args.settings)
         if args.seeds < 1:

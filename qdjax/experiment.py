@@ -168,7 +168,7 @@ def _plan(spec: Spec, cell: Cell, out: Path, *, overwrite: bool, resume: bool, d
         # Never started, or stopped before its first checkpoint (an experiment cut short before
         # this cell): there is nothing to continue, so --resume starts it (`qdjax run` refuses).
         resume, overwrite = False, True
-    return run_lib.plan_run(cell.algo, cell.env, spec.budget, spec.seeds, folder, settings=settings,
+    return run_lib.plan_run(cell.algo, cell.env, cell.budget, spec.seeds, folder, settings=settings,
                             env_params=env_params, overwrite=overwrite, resume=resume, chunk_steps=chunk_steps,
                             checkpoint_seconds=checkpoint_seconds, from_text=True, devices=devices)
 
@@ -178,7 +178,7 @@ def check_cell(spec: Spec, cell: Cell) -> None:
     process's to check, on its devices): the algorithm, its settings, the environment, the budget."""
     settings, env_params = cell.split()
     env = envs.make_env(cell.env, **algorithms.env_params(cell.algo, cell.env, env_params))
-    algorithms.build(cell.algo, env, spec.budget, settings, from_text=True)
+    algorithms.build(cell.algo, env, cell.budget, settings, from_text=True)
 
 
 def run_experiment(spec: Spec, out: str | Path, *, overwrite: bool = False, resume: bool = False,
@@ -202,6 +202,9 @@ def run_experiment(spec: Spec, out: str | Path, *, overwrite: bool = False, resu
                 check_cell(spec, cell)
         except ValueError as e:
             raise ValueError(f"{spec.path}: cell {cell.name} ({cell.where}): {e}") from None
+    if pid == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        report_lib.record_experiment(out, spec, count)
     n_devices = len(run_lib.select_devices(devices))
     print(f"qdjax: process {pid} of {count}: {len(mine)} of {len(spec.cells)} cells "
           f"({', '.join(c.name for c in mine) or 'none'}) on {n_devices} local device(s)", file=sys.stderr, flush=True)

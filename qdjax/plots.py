@@ -217,3 +217,105 @@ def save_experiment_figure(path: Path, panels: dict[str, dict[str, tuple[np.ndar
     fig = experiment_figure(panels, title)
     _save(fig, path)
     plt.close(fig)
+
+
+def experiment_curves_figure(cell_curves: dict[str, dict[str, np.ndarray]], splits: dict[str, dict], title: str):
+    """One environment's cells together: coverage against evaluations and the budget split (top
+    row), the running maximum reward of each area (middle) and the archived one (bottom), each
+    curve a mean +- std band over the seeds."""
+    plt = _pyplot()
+    first = next(iter(cell_curves.values()))
+    areas = sorted(int(c.rsplit("area", 1)[1]) for c in first if c.startswith("max_reward_area"))
+    cols = max(2, len(areas))
+    fig, axes = plt.subplots(3 if areas else 1, cols, figsize=(4.2 * cols, 3.2 * (3 if areas else 1)), squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for cell, c in cell_curves.items():
+        _mean_std_curve(axes[0, 0], c["evaluations"], c["coverage"], cell)
+        for i, a in enumerate(areas):
+            for row, col in ((1, f"max_reward_area{a}"), (2, f"max_reward_archived_area{a}")):
+                if col in c:
+                    _mean_std_curve(axes[row, i], c["evaluations"], c[col], cell)
+    axes[0, 0].axis("on")
+    _label(axes[0, 0], "evaluations", "coverage (%)", "coverage", 9)
+    for i, a in enumerate(areas):
+        for row, what in ((1, "all evaluations"), (2, "archived genomes (the thesis's)")):
+            axes[row, i].axis("on")
+            _label(axes[row, i], "evaluations", "max reward", f"area {a}: {what}", 9)
+    ax = axes[0, 1]
+    ax.axis("on")
+    names = list(splits)
+    parts = list(dict.fromkeys(k for s in splits.values() for k in s))
+    bottom = np.zeros(len(names))
+    for part in parts:
+        share = np.array([splits[c].get(part, {"mean": 0.0})["mean"] for c in names])
+        ax.bar(np.arange(len(names)), share, bottom=bottom, label=part)
+        bottom += share
+    ax.set_xticks(np.arange(len(names)), names, rotation=30, ha="right", fontsize=7)
+    ax.set_ylabel("share of the budget")
+    ax.set_title("budget split (mean over seeds)", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def archives_side_by_side_figure(env, archives: dict[str, tuple[np.ndarray, np.ndarray]], title: str, cols: int = 6):
+    """Each cell's final archive over the environment: ground-truth points, rewarded ones red."""
+    plt = _pyplot()
+    n = len(archives)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, min(n, cols), figsize=(2.8 * min(n, cols), 2.9 * rows), squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, (cell, (points, rewards)) in zip(axes.flat, archives.items()):
+        ax.axis("on")
+        draw_background(ax, env)
+        hit = np.asarray(rewards) > 0
+        ax.scatter(points[~hit, 0], points[~hit, 1], s=3, c="tab:blue", linewidths=0, alpha=0.8)
+        ax.scatter(points[hit, 0], points[hit, 1], s=5, c="tab:red", linewidths=0)
+        ax.set_title(f"{cell} ({len(points)})", fontsize=7)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def time_coverage_cells_figure(csv_paths: dict[str, Path], title: str):
+    """Coverage along the trajectory at each cell's last recorded generation (mean +- std over
+    seeds), from the cells' time_coverage.csv."""
+    import csv
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for cell, path in csv_paths.items():
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+        last = max(int(r["generation"]) for r in rows)
+        per_seed: dict[str, list[tuple[float, float]]] = {}
+        for r in rows:
+            if int(r["generation"]) == last:
+                per_seed.setdefault(r["seed"], []).append((float(r["t"]), float(r["coverage"])))
+        t = np.array([p[0] for p in next(iter(per_seed.values()))])
+        y = np.array([[p[1] for p in v] for v in per_seed.values()])
+        _mean_std_curve(ax, t, y, f"{cell} (gen {last})")
+    _label(ax, "fraction of the trajectory", "coverage (%)", title, 9)
+    return fig
+
+
+def _save_closed(path: Path, fig) -> None:
+    plt = _pyplot()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def save_experiment_curves(path: Path, cell_curves, splits, title: str) -> None:
+    _save_closed(path, experiment_curves_figure(cell_curves, splits, title))
+
+
+def save_archives_side_by_side(path: Path, env, archives, title: str) -> None:
+    _save_closed(path, archives_side_by_side_figure(env, archives, title))
+
+
+def save_time_coverage_cells(path: Path, csv_paths, title: str) -> None:
+    _save_closed(path, time_coverage_cells_figure(csv_paths, title))

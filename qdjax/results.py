@@ -98,6 +98,25 @@ def time_coverage_analysis(out: Path, env, algo, archive, history: History, seed
     return files
 
 
+def source_version() -> str:
+    """The code that ran: the git commit of qdjax's checkout (with "+dirty" for uncommitted
+    changes to tracked files), else the installed package's version."""
+    import subprocess
+
+    import qdjax
+
+    root = Path(qdjax.__file__).resolve().parent.parent
+    if (root / ".git").exists():
+        try:
+            git = lambda *a: subprocess.run(["git", "-C", str(root), *a], capture_output=True, text=True,  # noqa: E731
+                                            timeout=10, check=True).stdout.strip()
+            commit = git("rev-parse", "--short", "HEAD")
+            return commit + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
+        except (OSError, subprocess.SubprocessError):
+            pass
+    return f"qdjax {qdjax.__version__}"
+
+
 def write_results(out: Path, env, algo, config, state, history: History, wall: float, compile_seconds: float,
                   plots: bool, devices: Sequence[jax.Device] | None = None):
     """Write the run's files from the real seeds' state and history; `devices` (default: the
@@ -154,6 +173,7 @@ def write_results(out: Path, env, algo, config, state, history: History, wall: f
         "compile_seconds": round(compile_seconds, 3),
         "evals_per_second": round(float(evaluations.sum()) / wall, 2),
         "device": device_name(devices[0]),
+        "commit": source_version(),
         "devices": [str(d) for d in devices],
         "n_devices": len(devices),
         # Which process of a multi-process `qdjax experiment` ran it (0 of 1 for `qdjax run`).

@@ -27,6 +27,8 @@ algorithms = ["ns", "rs"]
 envs = ["point2d"]
 """
 CELLS = ["ns__point2d", "rs__point2d"]
+REPORT_FILES = ["experiment.json", "report.json", "report.md", "point2d_curves.png", "point2d_archives.png",
+                "point2d_time_coverage.png"]
 # Per cell: what differs between two runs of the same seeds (time, and where it ran).
 PLACE = ("wall_seconds", "compile_seconds", "device", "n_devices", "process_index")
 
@@ -74,7 +76,7 @@ BAD_SPECS = [
     (SPEC.replace("budget = 140", "budget = 30"), "spec.toml: cell ns__point2d (algorithms[0] x envs[0]): budget=30 is "
                                                   "invalid: must cover the initial population and one generation"),
     (SPEC.replace("budget = 140\n", ""), "spec.toml: budget is missing"),
-    (SPEC + "budgets = 3\n", "spec.toml: unknown field 'budgets'; valid: algorithms, budget, envs, first_seed, seeds, set"),
+    (SPEC + "budgets = 3\n", "spec.toml: unknown field 'budgets'; valid: algorithms, budget, chapter, claims, envs, first_seed,"),
     (SPEC.replace('"rs"', '"ns"'), "cells algorithms[0] x envs[0] and algorithms[1] x envs[0] are both 'ns__point2d': "
                                    "give one a tag"),
     (SPEC.replace('"rs"', '{name = "rs", tag = "a b"}'), "algorithms[1].tag='a b' is invalid"),
@@ -131,7 +133,7 @@ def single(tmp_path_factory):
 
 def test_one_process_writes_every_cell_as_qdjax_run_does_and_the_report(single):
     one = single / "one"
-    assert sorted(p.name for p in one.iterdir()) == sorted(CELLS + ["report.json", "report.md", "report.png"])
+    assert sorted(p.name for p in one.iterdir()) == sorted(CELLS + REPORT_FILES)
     for cell in CELLS:
         assert same_folders(one / cell, single / "run" / cell) == []
         a, b = (json.loads((f / cell / "summary.json").read_text()) for f in (one, single / "run"))
@@ -144,8 +146,9 @@ def test_one_process_writes_every_cell_as_qdjax_run_does_and_the_report(single):
     assert report["cells"][0]["coverage"]["per_seed"] == ns["coverage"]
     assert report["cells"][0]["coverage"]["mean"] == round(float(np.mean(ns["coverage"])), 4)
     md = (one / "report.md").read_text()
-    assert "## point2d" in md and "| ns__point2d | 2 |" in md and " ± " in md
-    assert (one / "report.png").read_bytes()[:4] == b"\x89PNG"
+    assert "## point2d" in md and "| ns__point2d | 2 | 140 |" in md and " ± " in md
+    for png in (f for f in REPORT_FILES if f.endswith(".png")):
+        assert (one / png).read_bytes()[:4] == b"\x89PNG" and f"]({png})" in md
 
 
 def test_resume_keeps_finished_cells_and_starts_the_unstarted_ones(capsys, single, tmp_path):
@@ -202,7 +205,7 @@ def test_two_processes_split_the_cells_and_report_the_same_numbers(single, tmp_p
     assert two["process_count"] == 2 and [r["process_index"] for r in two["cells"]] == [0, 1]
     strip = lambda rows: [{k: v for k, v in r.items() if k not in PLACE} for r in rows]
     assert strip(two["cells"]) == strip(one["cells"])
-    assert sorted(p.name for p in out.iterdir()) == sorted(CELLS + ["report.json", "report.md", "report.png"])
+    assert sorted(p.name for p in out.iterdir()) == sorted(CELLS + REPORT_FILES)
 
 
 SLURM = {"SLURM_JOB_ID": "7", "SLURM_STEP_NODELIST": "n[1-2]", "SLURM_PROCID": "0", "SLURM_LOCALID": "0"}
