@@ -14,13 +14,20 @@
 # STAX on Curling for as long as it lasts.
 # Part f (#30 items 1-2, first): the fused kernels by default on jax 0.11 -- each kernel's
 # lowering, speed and distribution check, then NS and SERENE on HardMaze and Kheperax beside us.
+# Part thesis (#31: the chapters at the thesis's scale): `gpu_pending.sh thesis CHAPTER [CELLS]`
+# runs `qdjax experiment thesis:CHAPTER --only CELLS` at full scale (15-20 seeds, the thesis's
+# budgets) into $RESULTS/CHAPTER with --resume, and packs what a report needs (no checkpoints, the
+# first seed's archive only: a full-scale checkpoint is 0.8-1.1 GB, past what a call brings back).
+# So each call must finish the cells it names: one cell per call. Measured on an H100 (2026-12-22):
+# ns__collectball at 5 seeds x 100k took 112 s, ns_multi__collectball did not finish in 420 s.
+#   for c in serene__hardmaze ns__hardmaze ...; do gpu_pending.sh thesis serene $c; done
 # Part p: what resolves the most issues per device second, for a session with little device time
 # left: #15's and #17's rows, then all of #19's, then #16's kernels.
 set -u
 OUT=${OUT:?set OUT to the folder for the results}
 R=${RESULTS:-/tmp/gpu_results}
 PART=${1:-1}
-case "$PART" in 1|2|p|f) ;; *) echo "gpu_pending.sh: part '$PART' is none of 1, 2, p, f" >&2; exit 2 ;; esac
+case "$PART" in 1|2|p|f|thesis) ;; *) echo "gpu_pending.sh: part '$PART' is none of 1, 2, p, f, thesis" >&2; exit 2 ;; esac
 L=$OUT/log.txt
 mkdir -p "$R"
 pack() { tar -cf "$OUT/.results.tar" -C "$R" . && mv "$OUT/.results.tar" "$OUT/results.tar"; }
@@ -39,6 +46,13 @@ antmaze_large() {
   step 120 python3 benchmarks/throughput.py --env antmaze --batches 32768 --generation-steps 0 --repeats 2 --out "$R/antmaze_32768.json"
 }
 case "$PART" in
+  thesis)
+    CH=${2:?gpu_pending.sh thesis CHAPTER [CELLS]}; CELLS=${3:-*}
+    step 560 python3 -m qdjax.cli experiment "thesis:$CH" --out "$R/$CH" --only "$CELLS" --resume --no-progress \
+      --checkpoint-every 60
+    tar -czf "$OUT/.$CH.tgz" -C "$R" --exclude=checkpoint.npz --exclude='archive_seed[1-9]*.npz' "$CH" \
+      && mv "$OUT/.$CH.tgz" "$OUT/$CH.tgz"
+    ;;
   2)
     antmaze_large
     step 90 python3 benchmarks/throughput.py --env hardmaze --batches "" --generation-steps 10 --full-run 500000 --full-run-algos ns --out "$R/fused_ns.json"
