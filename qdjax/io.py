@@ -34,6 +34,17 @@ def _atomic_write(path: Path, write: Callable[[Any], None], mode: str) -> None:
         raise
 
 
+def read_json(path) -> Any:
+    """A JSON file's content; a file that does not parse is a ValueError naming it (a truncated
+    file, a hand edit) rather than the parser's bare position."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except ValueError as e:
+        raise ValueError(f"{path} is not valid JSON ({e}): it was cut short or edited; restore it, or start the "
+                         "run again with --overwrite") from None
+
+
 def write_json(path, obj) -> None:
     _atomic_write(path, lambda f: json.dump(obj, f, indent=2, default=jsonable), "w")
 

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from qdjax import grid
+from qdjax.task import n_areas as n_areas_of
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,7 +96,7 @@ class Progress:
 
     def record(self, task, batch, mask, exploration: bool = True) -> Progress:
         """Count the masked-in evaluations of a batch of Individuals."""
-        in_area = (batch.area[:, None] == jnp.arange(task.n_areas)[None, :]) & mask[:, None]
+        in_area = (batch.area[:, None] == jnp.arange(n_areas_of(task))[None, :]) & mask[:, None]
         best = jnp.max(jnp.where(in_area, batch.reward[:, None], 0.0), axis=0)
         lo, hi = task.descriptor_low, task.descriptor_high
         cov = grid.mark(self.coverage_grid, batch.point, mask, lo, hi) if exploration else self.coverage_grid
@@ -124,8 +125,8 @@ def empty_progress(task) -> Progress:
     return Progress(
         coverage_grid=grid.empty_grid(dims),
         all_grid=grid.empty_grid(dims),
-        max_reward=jnp.zeros((task.n_areas,), jnp.float32),
-        rewarded=jnp.zeros((task.n_areas,), jnp.int32),
+        max_reward=jnp.zeros((n_areas_of(task),), jnp.float32),
+        rewarded=jnp.zeros((n_areas_of(task),), jnp.int32),
         evaluations=jnp.int32(0),
         explore_evaluations=jnp.int32(0),
     )

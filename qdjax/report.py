@@ -15,7 +15,6 @@ comparisons (`qdjax.stats`), and a verdict — holds, does not hold, or not test
 from __future__ import annotations
 
 import csv
-import json
 import math
 from pathlib import Path
 from typing import Any
@@ -47,7 +46,7 @@ def _final_rows(folder: Path) -> dict[str, dict[str, str]]:
 def metric_values(folder: Path, metric: str) -> list[float] | None:
     """One value per seed of a spec metric (`qdjax.spec.FORMAT`) from a cell's folder, in the
     summary's seed order; None where the run does not record it."""
-    s = json.loads((folder / "summary.json").read_text())
+    s = qio.read_json(folder / "summary.json")
     name, _, arg = metric.partition(":")
     if name in ("coverage", "coverage_all", "learned_gt_correlation"):
         v = s.get(name)
@@ -86,7 +85,7 @@ def _time_coverage_at(folder: Path, seeds, t: float) -> list[float] | None:
 
 def cell_row(folder: Path, name: str, algo: str, env: str, key: str | None = None) -> dict[str, Any]:
     """One cell's line of the report, from its summary.json (and metrics.csv)."""
-    s = json.loads((folder / "summary.json").read_text())
+    s = qio.read_json(folder / "summary.json")
     row = {
         "cell": name, "algo": algo, "key": key or algo, "env": env, "folder": folder.name, "seeds": s["seeds"],
         "budget": s.get("budget"),
@@ -385,10 +384,7 @@ def rewrite(out: str | Path, plots: bool = True) -> dict[str, Any]:
     path = out / EXPERIMENT_FILE
     if not path.exists():
         raise ValueError(f"{out} holds no {EXPERIMENT_FILE}: not an experiment folder (written by qdjax experiment)")
-    try:
-        rec = json.loads(path.read_text())
-    except ValueError as e:
-        raise ValueError(f"{path} is not valid JSON ({e}): the experiment's record is damaged") from None
+    rec = qio.read_json(path)
     spec = spec_lib.from_record(rec)
     missing = [c.name for c in spec.cells if not (out / c.name / "summary.json").exists()]
     if missing:

@@ -131,6 +131,15 @@ def check_memory(algo, n_seeds: int, n_devices: int = 1) -> None:
                          "lower --budget or --seeds")
 
 
+def first_difference(a: Any, b: Any, where: str = "") -> tuple[str, Any, Any]:
+    """(dotted path, a's value, b's value) of the first place two JSON values differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            if a.get(k, "<absent>") != b.get(k, "<absent>"):
+                return first_difference(a.get(k, "<absent>"), b.get(k, "<absent>"), f"{where}.{k}" if where else k)
+    return where or "(the whole file)", a, b
+
+
 @dataclasses.dataclass
 class Plan:
     """A run checked by `plan_run`: what `execute` needs, nothing written yet. `resumed` is the
@@ -187,10 +196,14 @@ def plan_run(
     plan = Plan(out, env, algo, config, Runner(algo, seeds, chunk_steps, chosen), overwrite, resume)
     if resume:
         previous = out / "config.json"
-        if previous.exists() and json.loads(previous.read_text()) != json.loads(json.dumps(config, default=qio.jsonable)):
-            raise ValueError(f"--resume: {previous} describes another run; use a new --out, or --overwrite")
+        if previous.exists():
+            recorded, asked = qio.read_json(previous), json.loads(json.dumps(config, default=qio.jsonable))
+            if recorded != asked:
+                where, was, now = first_difference(recorded, asked)
+                raise ValueError(f"--resume: {previous} describes another run ({where}: {was!r} there, {now!r} "
+                                 "asked now); resume with the same settings, use a new --out, or --overwrite")
         if (out / "summary.json").exists() and previous.exists():
-            plan.finished = {**json.loads((out / "summary.json").read_text()), "already_finished": True}
+            plan.finished = {**qio.read_json(out / "summary.json"), "already_finished": True}
             return plan
         if not (out / CHECKPOINT).exists():
             raise ValueError(f"--resume: nothing to resume in {out} (no {CHECKPOINT}); run without --resume")

@@ -107,6 +107,7 @@ def is_env(obj) -> bool:
 
 
 def n_areas(task) -> int:
+    """The task's reward areas: its `n_areas`, 0 when it has none."""
     return int(getattr(task, "n_areas", 0))
 
 
@@ -128,6 +129,15 @@ def as_task(task, needs: Needs, unroll: int = 1):
         if not hasattr(task, attr):
             raise ValueError(f"task {type(task).__name__} has no {attr!r}; a task needs genome_size, descriptor_low, "
                              "descriptor_high and evaluate(genomes, key) (see qdjax.task)")
+    size = task.genome_size
+    if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or size < 1:
+        raise ValueError(f"task {type(task).__name__}.genome_size={size!r}: must be an integer >= 1")
+    areas = getattr(task, "n_areas", 0)
+    if isinstance(areas, bool) or not isinstance(areas, (int, np.integer)) or areas < 0:
+        raise ValueError(f"task {type(task).__name__}.n_areas={areas!r}: must be an integer >= 0 (or absent: 0)")
+    if hasattr(task, "evaluate") and not callable(task.evaluate):
+        raise ValueError(f"task {type(task).__name__}.evaluate is not callable: it must be evaluate(genomes, key) "
+                         "-> Outcome (or absent, for a task driven by ask/tell)")
     if len(task.descriptor_low) != len(task.descriptor_high) or not all(
             lo < hi for lo, hi in zip(task.descriptor_low, task.descriptor_high)):
         raise ValueError(f"task descriptor bounds {task.descriptor_low} .. {task.descriptor_high}: need one (low < high) "

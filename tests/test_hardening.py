@@ -137,7 +137,17 @@ def test_resume_with_another_setting_is_refused(capsys, run_copy):
     code, _, err = run_cli(capsys, "run", "ns", "point2d", "--seeds", "2", "--out", run_copy, *POINT, "--resume",
                            "--set", "generation.k=10")
     one_line_error(code, err)
-    assert "describes another run" in err
+    assert "describes another run (settings.generation.k: 15 there, 10 asked now)" in err
+
+
+@pytest.mark.parametrize("name", ["config.json", "summary.json"])
+def test_a_truncated_json_file_is_named(capsys, run_copy, name):
+    """Issue #33 item 5: a cut config.json or summary.json names the file, not a parser position."""
+    text = (run_copy / name).read_text()
+    (run_copy / name).write_text(text[: len(text) // 2])
+    code, _, err = run_cli(capsys, "run", "ns", "point2d", "--seeds", "2", "--out", run_copy, *POINT, "--resume")
+    one_line_error(code, err)
+    assert f"{run_copy / name} is not valid JSON" in err
 
 
 def test_checkpoints_are_keyed_by_field_and_refuse_what_does_not_fit(tmp_path):
@@ -249,3 +259,35 @@ def test_sigint_while_compiling_exits_at_once(tmp_path):
     assert proc.wait(30) == 128 + signal.SIGINT
     assert time.monotonic() - sent < 5.0
     assert "interrupted while compiling" in log.read_text() and "Traceback" not in log.read_text()
+
+
+def test_a_task_without_n_areas_has_none_and_a_bad_task_is_named():
+    """Issue #33 item 7: n_areas is optional (0 reward areas); every Task attribute is checked
+    when the search is made, with one error naming the task, the field and the rule."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    import qdjax
+    from qdjax import Outcome
+
+    @dataclasses.dataclass(frozen=True)
+    class Plane:
+        genome_size: int = 2
+        descriptor_low: tuple = (-5.0, -5.0)
+        descriptor_high: tuple = (5.0, 5.0)
+
+        def evaluate(self, genomes, key=None):
+            n = genomes.shape[0]
+            return Outcome(descriptor=genomes, reward=jnp.zeros(n), area=-jnp.ones(n, jnp.int32))
+
+    ns = qdjax.make("ns", Plane(), 400, generation={"population": 20})
+    state, metrics = jax.jit(ns.step)(jax.jit(ns.init)(jax.random.key(0)))
+    assert metrics.max_reward.shape == (0,) and float(metrics.coverage) > 0
+    for field, value, rule in (("genome_size", 0, "must be an integer >= 1"), ("genome_size", 2.5, "integer"),
+                               ("n_areas", -1, "must be an integer >= 0"), ("evaluate", 3, "is not callable")):
+        bad = dataclasses.make_dataclass("Bad", [(field, object, dataclasses.field(default=value))], bases=(Plane,),
+                                         frozen=True)()
+        with pytest.raises(ValueError, match=f"task Bad.{field}.*{rule}"):
+            qdjax.make("ns", bad, 400)
