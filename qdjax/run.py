@@ -18,8 +18,10 @@ of config.json (it does not change the results, only where they are computed).
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import json
 import os
+import socket
 import sys
 import time
 from collections.abc import Sequence
@@ -75,7 +77,7 @@ def check_out_dir(out: Path, overwrite: bool, resume: bool) -> None:
     """The folder can take this run; nothing on disk changes."""
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a folder")
-    if out.exists() and any(out.iterdir()) and not (overwrite or resume):
+    if out.exists() and any(p.name != LOCK_FILE for p in out.iterdir()) and not (overwrite or resume):
         raise ValueError(f"--out {out} exists and is not empty; pass --overwrite to replace it or --resume to continue it")
     existing = out
     while not existing.exists():
@@ -84,6 +86,61 @@ def check_out_dir(out: Path, overwrite: bool, resume: bool) -> None:
         raise ValueError(f"--out {out}: {existing} is a file, not a folder")
     if not os.access(existing, os.W_OK | os.X_OK):
         raise ValueError(f"--out {out}: cannot write in {existing} (permission denied); choose another folder")
+
+
+#: The run folder's owner: a file locked (flock) by the process writing the folder. The kernel
+#: releases the lock when that process ends, however it ends, so a crash never leaves it held.
+LOCK_FILE = ".qdjax.lock"
+
+
+def _in_use(out: Path, path: Path) -> ValueError:
+    try:
+        owner = path.read_text().strip() or "unknown"
+    except OSError:
+        owner = "unknown"
+    return ValueError(f"--out {out} is in use by another qdjax process ({owner}): wait for it to finish, or stop it "
+                      "(SIGINT or SIGTERM checkpoints it; then --resume)")
+
+
+def lock_folder(out: Path) -> int:
+    """Own `out` (an existing folder) until `unlock_folder`: returns the lock's file descriptor,
+    or raises a ValueError naming the process that owns it."""
+    path = out / LOCK_FILE
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise _in_use(out, path) from None
+        try:  # the owner before us may have removed the file between our open and our lock
+            if os.fstat(fd).st_ino == os.stat(path).st_ino:
+                break
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+    os.ftruncate(fd, 0)
+    os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}, since {time.strftime('%Y-%m-%d %H:%M:%S')}".encode())
+    return fd
+
+
+def unlock_folder(out: Path, fd: int) -> None:
+    (out / LOCK_FILE).unlink(missing_ok=True)  # while still held: no other process owns this file
+    os.close(fd)
+
+
+def check_not_in_use(out: Path) -> None:
+    """Refuse at planning time a folder that another process is writing (nothing changes)."""
+    path = out / LOCK_FILE
+    if not path.exists():
+        return
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise _in_use(out, path) from None
+    finally:
+        os.close(fd)
 
 
 def clear_old_run(out: Path) -> None:
@@ -193,6 +250,7 @@ def plan_run(
     }
     check_memory(algo, len(seeds), min(len(chosen), len(seeds)))
     check_out_dir(out, overwrite, resume)
+    check_not_in_use(out)
     plan = Plan(out, env, algo, config, Runner(algo, seeds, chunk_steps, chosen), overwrite, resume)
     if resume:
         previous = out / "config.json"
@@ -242,10 +300,19 @@ def execute(plan: Plan, progress: bool = True, checkpoint_seconds: float = 60.0,
     the summary (a finished run's, marked `already_finished`, without running anything)."""
     if plan.finished is not None:
         return plan.finished
-    out, env, algo, config, runner, budget = plan.out, plan.env, plan.algo, plan.config, plan.runner, plan.algo.budget
-    if plan.overwrite and not plan.resume and out.exists():
-        clear_old_run(out)
+    out = plan.out
     out.mkdir(parents=True, exist_ok=True)
+    fd = lock_folder(out)
+    try:
+        return _execute(plan, progress, checkpoint_seconds, plots)
+    finally:
+        unlock_folder(out, fd)
+
+
+def _execute(plan: Plan, progress: bool, checkpoint_seconds: float, plots: bool) -> dict[str, Any]:
+    out, env, algo, config, runner, budget = plan.out, plan.env, plan.algo, plan.config, plan.runner, plan.algo.budget
+    if plan.overwrite and not plan.resume:
+        clear_old_run(out)
     qio.write_json(out / "config.json", config)
 
     start = time.perf_counter()

@@ -291,3 +291,32 @@ def test_a_task_without_n_areas_has_none_and_a_bad_task_is_named():
                                          frozen=True)()
         with pytest.raises(ValueError, match=f"task Bad.{field}.*{rule}"):
             qdjax.make("ns", bad, 400)
+
+
+def test_a_run_folder_has_one_owner_and_a_killed_owner_frees_it(tmp_path):
+    """Issue #33 item 1, with real processes: while a run writes its folder, a second --overwrite
+    (or --resume) on it is refused in one line naming the owner, and changes nothing; kill -9 of
+    the owner frees the folder, and --resume then finishes the run."""
+    out = tmp_path / "x"
+    env = {**os.environ, "PYTHONPATH": str(REPO), "JAX_PLATFORMS": "cpu"}
+    args = [sys.executable, "-m", "qdjax.cli", "run", "ns", "hardmaze", "--budget", "10000", "--set",
+            "env.episode_length=50", "--out", str(out), "--no-progress", "--no-plots", "--checkpoint-every", "0",
+            "--chunk", "1"]
+    first = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while not (out / "checkpoint.npz").exists():
+        assert first.poll() is None and time.monotonic() < deadline, first.communicate()[1][-2000:]
+        time.sleep(0.05)
+    first.send_signal(signal.SIGSTOP)  # still the owner, and still unfinished, whatever the machine's speed
+    config = (out / "config.json").read_bytes()
+    for extra in (["--overwrite", "--set", "generation.k=10"], ["--resume"]):
+        second = subprocess.run(args + extra, env=env, capture_output=True, text=True, timeout=300)
+        assert second.returncode == 2 and "is in use by another qdjax process (pid" in second.stderr, second.stderr
+        assert len(second.stderr.strip().splitlines()) == 1
+    assert (out / "config.json").read_bytes() == config and first.poll() is None
+    first.send_signal(signal.SIGKILL)
+    first.wait(timeout=60)
+    resumed = subprocess.run(args + ["--resume"], env=env, capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert json.loads((out / "summary.json").read_text())["evaluations"] == [10000]
+    assert not (out / qdjax.run.LOCK_FILE).exists()
