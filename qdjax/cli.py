@@ -81,6 +81,8 @@ def _parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("report", help="rewrite an experiment's report from its folders (report.md, PNGs)")
     rep.add_argument("out", help="the experiment folder (holding report.json or experiment.json and the cells)")
     rep.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    rep.add_argument("--spec", default=None, help="take the claims, published numbers and notes from this spec "
+                     "(a newer version of the one that ran: it must give the same cells)")
     return p
 
 
@@ -202,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "report":
             from qdjax import report as report_lib
 
-            written = report_lib.rewrite(args.out, plots=not args.no_plots)
+            written = report_lib.rewrite(args.out, plots=not args.no_plots, spec_path=args.spec)
             print(f"report in {args.out}/ ({', '.join(written['files'])})")
             return 0
         algorithms.resolve(args.algo)

@@ -154,13 +154,21 @@ def test_claim(claim: dict[str, Any], samples: dict[tuple[str, str], list[float]
     Not testable: a cell missing, or too few seeds for the corrected test to reach ALPHA."""
     env_list = [claim["env"]] if isinstance(claim["env"], str) else list(claim["env"])
     b_list = [claim["b"]] if isinstance(claim["b"], str) else list(claim["b"])
-    pairs = [(env, claim["a"], b) for env in env_list for b in b_list]
-    missing = [f"{k}__{env}" for env, a, b in pairs for k in (a, b) if samples.get((env, k)) is None]
     result: dict[str, Any] = {"id": claim["id"], "text": claim["text"], "kind": claim["kind"],
                               "metric": claim["metric"], "thesis": claim.get("thesis", ""), "comparisons": []}
-    if missing:
+    # The claim is tested on the environments whose cells all ran; the others are named.
+    ran = [env for env in env_list if all(samples.get((env, k)) is not None for k in [claim["a"], *b_list])]
+    skipped = [env for env in env_list if env not in ran]
+    result["envs_tested"], result["envs_not_run"] = ran, skipped
+    note = f" (not run: {', '.join(skipped)})" if skipped and ran else ""
+    if not ran:
+        result.update(verdict="not testable at this scale", why=f"no cell run on {', '.join(skipped)}")
+        return result
+    pairs = [(env, claim["a"], b) for env in ran for b in b_list]
+    flat = [(samples[(env, a)], samples[(env, b)]) for env, a, b in pairs]
+    if all(len(set(va) | set(vb)) == 1 for va, vb in flat):
         result.update(verdict="not testable at this scale",
-                      why=f"not run or not recorded: {', '.join(sorted(set(missing)))}")
+                      why=f"every seed of every cell gives {flat[0][0][0]:g}: nothing to compare{note}")
         return result
     raw = [stats.mann_whitney(samples[(env, a)], samples[(env, b)]) for env, a, b in pairs]
     adjusted = stats.holm([p for _, p in raw])
@@ -176,7 +184,7 @@ def test_claim(claim: dict[str, Any], samples: dict[tuple[str, str], list[float]
         ok = all(r <= tol for r in rel)
         result.update(verdict="holds" if ok else "does not hold",
                       why=f"relative difference of the means {', '.join(f'{r:.1%}' for r in rel)} "
-                          f"({'all' if ok else 'not all'} within {tol:.0%})")
+                          f"({'all' if ok else 'not all'} within {tol:.0%}){note}")
         return result
     m = len(comps)
     reachable = max(m * _min_p(c["n_a"], c["n_b"]) for c in comps)
@@ -195,7 +203,8 @@ def test_claim(claim: dict[str, Any], samples: dict[tuple[str, str], list[float]
     else:
         result.update(verdict="does not hold",
                       why=f"{sum(r and s for r, s in zip(right, significant))} of {m} comparisons significant "
-                          "in the claimed direction")
+                          f"in the claimed direction, {sum(right)} of {m} means in it")
+    result["why"] += note
     return result
 
 
@@ -247,6 +256,9 @@ def markdown(report: dict[str, Any]) -> str:
              f"{report['process_count']} process(es). Values are mean ± std over the seeds (population std); "
              f"tests are two-sided Mann–Whitney U with Holm–Bonferroni correction over each claim's comparisons, "
              f"at level {ALPHA}.", ""]
+    notes = (report.get("spec_fields") or {}).get("notes", [])
+    if notes:
+        lines += ["## Read first", ""] + [f"- {n}" for n in notes] + [""]
     if report.get("published"):
         lines += ["## The thesis's numbers beside ours", "",
                   "| env | algorithm | metric | thesis | ours | seeds | source |", "|---|---|---|---|---|---|---|"]
@@ -256,6 +268,12 @@ def markdown(report: dict[str, Any]) -> str:
         lines.append("")
     if report.get("claims"):
         lines += ["## Claims of the thesis, tested", "",
+                  "Verdicts: **holds** — every comparison significant in the claimed direction; **does not "
+                  "hold** — the test could reach the level, but our data do not show the claimed difference "
+                  "(or show the opposite; at a reduced scale that is a missing confirmation, not a refutation); "
+                  "**not testable at this scale** — too few seeds for any p-value below the level after the "
+                  "correction, no cell run, or every seed giving the same value. A claim over several "
+                  "environments is tested on those that ran. \"similar\": the means within the tolerance.", "",
                   "| claim | metric | thesis | verdict | why |", "|---|---|---|---|---|"]
         for c in report["claims"]:
             lines.append(f"| {c['text']} (`{c['id']}`) | {c['metric']} | {c['thesis']} | **{c['verdict']}** | "
@@ -376,8 +394,11 @@ def record_experiment(out: Path, spec, process_count: int) -> None:
                                                  "process_count": process_count})
 
 
-def rewrite(out: str | Path, plots: bool = True) -> dict[str, Any]:
-    """Rebuild the report of the experiment in `out` from experiment.json and the cells' folders."""
+def rewrite(out: str | Path, plots: bool = True, spec_path: str | Path | None = None) -> dict[str, Any]:
+    """Rebuild the report of the experiment in `out` from experiment.json and the cells' folders.
+    With `spec_path`, the claims, published numbers, notes and title come from that spec (a newer
+    version of the one the cells ran, e.g. `thesis:serene`), which must give the same cells at
+    the recorded scale: same folders, algorithms, environments, settings and budgets."""
     from qdjax import spec as spec_lib
 
     out = Path(out)
@@ -386,6 +407,14 @@ def rewrite(out: str | Path, plots: bool = True) -> dict[str, Any]:
         raise ValueError(f"{out} holds no {EXPERIMENT_FILE}: not an experiment folder (written by qdjax experiment)")
     rec = qio.read_json(path)
     spec = spec_lib.from_record(rec)
+    if spec_path is not None:
+        newer = spec_lib.from_record({**rec, "spec": str(spec_lib.resolve_path(spec_path)),
+                                      "raw": spec_lib.read(spec_path)})
+        same = lambda s: [(c.name, c.algo, c.env, c.settings, c.budget) for c in s.cells]  # noqa: E731
+        if same(newer) != same(spec):
+            raise ValueError(f"{spec_path} does not give the cells that ran in {out} (at the recorded scale): "
+                             "its report would not describe these runs")
+        spec = newer
     missing = [c.name for c in spec.cells if not (out / c.name / "summary.json").exists()]
     if missing:
         raise ValueError(f"{len(missing)} cell(s) of {out} have no summary.json yet: {', '.join(missing)} "

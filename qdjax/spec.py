@@ -38,6 +38,7 @@ spec file (TOML, or JSON with the same fields):
   algorithms = ["ns", {name = "serene", tag = "ucb", set = ["scheduler=ucb"]}]
   envs = ["hardmaze", {name = "curling", set = ["episode_length=300"], budget = 50000}]
   metric = "coverage"                  # the headline metric of the report's tables (optional)
+  notes = ["..."]                      # what a reader of the report must know (optional)
   [[published]]                        # the thesis's numbers, shown beside ours (optional, repeatable)
   env = "hardmaze"; metric = "coverage"; values = {ns = 72.99}; source = "Table 3.1"
   [[claims]]                           # a comparison the report tests (optional, repeatable)
@@ -52,8 +53,8 @@ archive_coverage, max_reward:N, max_reward_archived:N, budget_split:N (or :none)
 time_coverage:T (T in [0, 1]), learned_gt_correlation. A claim's a and b name algorithms (or
 entry tags) of the spec."""
 
-FIELDS = ("algorithms", "budget", "chapter", "claims", "envs", "first_seed", "metric", "published", "seeds", "set",
-          "title")
+FIELDS = ("algorithms", "budget", "chapter", "claims", "envs", "first_seed", "metric", "notes", "published", "seeds",
+          "set", "title")
 ENTRY_FIELDS = ("budget", "name", "set", "tag")
 CLAIM_FIELDS = ("a", "b", "env", "id", "kind", "metric", "text", "thesis", "tolerance")
 PUBLISHED_FIELDS = ("env", "metric", "source", "values")
@@ -275,6 +276,9 @@ def _check(path: Path, raw: dict[str, Any], seeds: int | None = None) -> Spec:
             config_lib.fail(field, raw[field], "must be a string")
     if "metric" in raw:
         _metric("metric", raw["metric"])
+    notes = raw.get("notes", [])
+    if not isinstance(notes, list) or not all(isinstance(n, str) for n in notes):
+        config_lib.fail("notes", notes, "must be a list of strings (printed at the top of the report)")
     config_lib.check_int("budget", budget, 1)
     config_lib.check_int("seeds", n_seeds, 1)
     if isinstance(first, bool) or not isinstance(first, int) or not 0 <= first <= 2**32 - n_seeds:

@@ -63,3 +63,12 @@ def test_claim_verdicts():
     four = {(e, k): v[:4] for e in ("e", "f") for k, v in (("a", A), ("b", B))}
     assert report.test_claim(claim("greater", env=("e", "f")), four)["verdict"] == "not testable at this scale"
     assert report.test_claim(claim("greater", env=("e",)), four)["verdict"] == "holds"
+
+
+def test_a_claim_is_tested_on_the_envs_that_ran_and_constant_samples_say_nothing():
+    samples = {("e", "a"): A, ("e", "b"): B, ("f", "a"): None, ("f", "b"): B}
+    r = report.test_claim(claim("greater", env=("e", "f")), samples)
+    assert r["verdict"] == "holds" and r["envs_not_run"] == ["f"] and "(not run: f)" in r["why"]
+    zeros = {("e", "a"): [0.0] * 6, ("e", "b"): [0.0] * 6}
+    r = report.test_claim(claim("greater"), zeros)
+    assert r["verdict"] == "not testable at this scale" and "every seed of every cell gives 0" in r["why"]
