@@ -130,7 +130,7 @@ REGISTRY: dict[str, Entry] = {e.name: e for e in [
     _e("me", "ME", "MAP-Elites: parents uniform from a 50x50 grid of the ground-truth descriptor, batch 100",
        dataclasses.replace(NS, selection=FromArchive(), archive=Grid(),
                            generation=Sizes(population=100, offspring_per_parent=1))),
-    _e("cma_me", "CMA-ME", "MAP-Elites with CMA-ES optimizing emitters (evosax), all emitters in lockstep",
+    _e("cma_me", "CMA-ME", "MAP-Elites with 100 CMA-ES optimizing emitters (evosax), one advanced per iteration (the authors')",
        dataclasses.replace(NS, archive=Grid(initial=False), exploitation=CMAEmitters(), scheduler=ExploitOnly())),
     _e("moo_nr", "MOO-NR", "NSGA-II on (novelty, reward)",
        dataclasses.replace(NS, selection=NSGA2(objectives=("novelty", "reward")))),

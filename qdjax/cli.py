@@ -244,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     cov = ", ".join(f"{c:.2f}" for c in summary["coverage"])
     print(f"{summary['algo']} on {summary['env']}: coverage {cov} % (seeds {summary['seeds']}); "
-          f"{sum(summary['evaluations'])} evaluations in {summary['wall_seconds']:.1f} s "
+          f"{summary['budget']} evaluations x {len(summary['seeds'])} seed(s) in {summary['wall_seconds']:.1f} s "
           f"({summary['evals_per_second']:.0f}/s on {summary['device']}"
           f"{' x ' + str(summary['n_devices']) if summary['n_devices'] > 1 else ''})")
     print(f"results in {args.out}/ ({', '.join(summary['files'])})")
