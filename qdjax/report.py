@@ -351,6 +351,15 @@ def _short_scale(report: dict) -> str:
     return f"{sc['seeds']} of {sc['spec_seeds']} seeds, budgets x {sc['budget_scale']:g}"
 
 
+def spec_name(path: Path) -> str:
+    """How a report names its spec: thesis:<chapter> for a shipped one, else its path."""
+    from qdjax import spec as spec_lib
+
+    shipped = {p.resolve(): name for name, p in spec_lib.thesis_specs().items()}
+    name = shipped.get(Path(path).resolve())
+    return f"{spec_lib.THESIS_PREFIX}{name}" if name else str(path)
+
+
 def write_report(out: Path, spec, process_count: int, plots: bool = True) -> dict[str, Any]:
     """Write out/report.json, report.md and (with plots) the PNGs for every cell of `spec` (a
     `qdjax.spec.Spec`); returns the report."""
@@ -361,7 +370,7 @@ def write_report(out: Path, spec, process_count: int, plots: bool = True) -> dic
               {p["metric"] for p in raw.get("published", [])}
     samples = _samples(rows, out, metrics)
     report = {
-        "spec": str(spec.path), "title": raw.get("title", ""), "chapter": raw.get("chapter", ""),
+        "spec": spec_name(spec.path), "title": raw.get("title", ""), "chapter": raw.get("chapter", ""),
         "spec_fields": raw, "budget": spec.budget, "seeds": list(spec.seeds), "scale": spec.scale,
         "metric": spec.metric, "process_count": process_count, "cells": rows,
         "published": published_rows(raw, rows, samples),
