@@ -14,11 +14,26 @@ from typing import Any
 
 import numpy as np
 
+#: The temporary files of writes in progress: a signal handler that must exit at once removes
+#: them first (`discard_pending`), so that an interrupted write leaves no stray file.
+PENDING: set[str] = set()
+
+
+def discard_pending() -> None:
+    """Remove the temporary files of the writes in progress (before an immediate exit)."""
+    for tmp in list(PENDING):
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        PENDING.discard(tmp)
+
 
 def _atomic_write(path: Path, write: Callable[[Any], None], mode: str) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    PENDING.add(tmp)
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; results should be readable as usual
@@ -32,6 +47,8 @@ def _atomic_write(path: Path, write: Callable[[Any], None], mode: str) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    finally:
+        PENDING.discard(tmp)
 
 
 def read_json(path) -> Any:

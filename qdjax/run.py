@@ -311,13 +311,19 @@ def execute(plan: Plan, progress: bool = True, checkpoint_seconds: float = 60.0,
 
 def _execute(plan: Plan, progress: bool, checkpoint_seconds: float, plots: bool) -> dict[str, Any]:
     out, env, algo, config, runner, budget = plan.out, plan.env, plan.algo, plan.config, plan.runner, plan.algo.budget
-    if plan.overwrite and not plan.resume:
-        clear_old_run(out)
-    qio.write_json(out / "config.json", config)
-
     start = time.perf_counter()
     label = f"{algo.name} {config['env']} x{len(runner.seeds)} seeds"
-    with Interrupts(f"interrupted while compiling: nothing was run; start again with --overwrite --out {out}") as stop:
+    fresh = plan.resumed is None
+    # From here a signal exits at once with what the folder then holds; the old run's files are
+    # cleared and config.json written under the same guard (an interrupted write leaves no file).
+    message = (f"interrupted while compiling, before the run started: {out} holds its config.json at most; "
+               f"start again with --overwrite --out {out}" if fresh else
+               f"interrupted while compiling: the checkpoint in {out} is unchanged; continue with --resume")
+    with Interrupts(message) as stop:
+        stop.compiling = True
+        if plan.overwrite and not plan.resume:
+            clear_old_run(out)
+        qio.write_json(out / "config.json", config)
         report = CompileReport(f"compiling {algo.name} for {config['env']}", enabled=progress)
         stop.compiling = True
         runner.compile(report)

@@ -44,6 +44,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from qdjax import io as qio
 from qdjax import task as task_lib
 
 AXIS = "seeds"  # the mesh axis that the seeds lie on
@@ -167,6 +168,7 @@ class Interrupts:
 
     def _handle(self, signum, frame):
         if self.compiling or self.received is not None:
+            qio.discard_pending()  # an atomic write cut short leaves no temporary file
             print(f"\nqdjax: {self.compile_message if self.compiling else 'interrupted again: exiting now'}",
                   file=sys.stderr, flush=True)
             os._exit(128 + signum)

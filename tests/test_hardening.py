@@ -320,3 +320,24 @@ def test_a_run_folder_has_one_owner_and_a_killed_owner_frees_it(tmp_path):
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert json.loads((out / "summary.json").read_text())["evaluations"] == [10000]
     assert not (out / qdjax.run.LOCK_FILE).exists()
+
+
+@pytest.mark.parametrize("delay", [0.3, 0.6, 1.0, 2.0, 3.5])
+def test_ctrl_c_in_the_first_seconds_is_one_clean_line(tmp_path, delay):
+    """Issue #33 item 3: SIGINT while the command starts (imports: about 0.1-3 s), plans or writes
+    config.json exits with 130 and one line that says what the folder holds; no traceback, no
+    temporary file left. (Python's own start-up, its first ~0.1 s, runs no code of ours.)"""
+    out = tmp_path / "x"
+    env = {**os.environ, "PYTHONPATH": str(REPO), "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.Popen([sys.executable, "-m", "qdjax._entry", "run", "ns", "hardmaze", "--budget", "4000",
+                             "--set", "env.episode_length=50", "--out", str(out), "--no-progress"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(delay)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode in (0, 128 + signal.SIGINT), err
+    assert "Traceback" not in err and "Exception ignored" not in err and "KeyboardInterrupt" not in err, err
+    leftovers = list(out.glob(".*.tmp")) if out.exists() else []
+    assert leftovers == []
+    if "nothing was written" in err:
+        assert not out.exists() or not [p for p in out.iterdir() if p.name != qdjax.run.LOCK_FILE]
