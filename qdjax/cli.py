@@ -228,6 +228,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"qdjax: error: {e}", file=sys.stderr)
         return 2
+    except runner.NonFiniteOutcomes as e:
+        print(f"qdjax: error: {e}", file=sys.stderr)
+        return 1
     except runner.Stopped as e:
         where = f"{args.out}/<cell>/" if args.command == "experiment" else f"{args.out}/"
         print(f"qdjax: {e}; checkpoint saved in {where}checkpoint.npz: continue with the same command and "

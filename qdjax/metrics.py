@@ -71,6 +71,8 @@ PROGRESS_FIELDS = (
     Field("coverage_all", "% of the grid reached by all evaluations, exploitation included"),
     Field("max_reward", "best reward seen in each reward area (running maximum over all evaluations)", per_area=True),
     Field("rewarded", "evaluations that earned a reward in each area", per_area=True),
+    Field("non_finite", "evaluations whose ground-truth point or reward was NaN or infinite (refused: a run "
+                        "stops with an error after the chunk that met one)"),
 )
 ARCHIVED_REWARD = Field("max_reward_archived", "best reward in each area among the archived genomes (novelty and "
                         "reward archives: the thesis' definition)", per_area=True)
@@ -93,6 +95,7 @@ class Progress:
     rewarded: jax.Array  # (A,) evaluations that earned a reward in each area
     evaluations: jax.Array
     explore_evaluations: jax.Array  # the exploration share of `evaluations`
+    non_finite: jax.Array  # evaluations with a NaN or infinite point or reward
 
     def record(self, task, batch, mask, exploration: bool = True) -> Progress:
         """Count the masked-in evaluations of a batch of Individuals."""
@@ -101,7 +104,9 @@ class Progress:
         lo, hi = task.descriptor_low, task.descriptor_high
         cov = grid.mark(self.coverage_grid, batch.point, mask, lo, hi) if exploration else self.coverage_grid
         n = mask.sum(dtype=jnp.int32)
+        finite = jnp.isfinite(batch.point).reshape(batch.point.shape[0], -1).all(-1) & jnp.isfinite(batch.reward)
         return Progress(
+            non_finite=self.non_finite + (mask & ~finite).sum(dtype=jnp.int32),
             coverage_grid=cov,
             all_grid=grid.mark(self.all_grid, batch.point, mask, lo, hi),
             max_reward=jnp.maximum(self.max_reward, best),
@@ -117,7 +122,8 @@ class Progress:
 
     def metrics(self) -> dict[str, jax.Array]:
         return dict(evaluations=self.evaluations, coverage=grid.coverage(self.coverage_grid),
-                    coverage_all=grid.coverage(self.all_grid), max_reward=self.max_reward, rewarded=self.rewarded)
+                    coverage_all=grid.coverage(self.all_grid), max_reward=self.max_reward, rewarded=self.rewarded,
+                    non_finite=self.non_finite)
 
 
 def empty_progress(task) -> Progress:
@@ -129,4 +135,5 @@ def empty_progress(task) -> Progress:
         rewarded=jnp.zeros((n_areas_of(task),), jnp.int32),
         evaluations=jnp.int32(0),
         explore_evaluations=jnp.int32(0),
+        non_finite=jnp.int32(0),
     )

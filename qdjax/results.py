@@ -161,6 +161,8 @@ def write_results(out: Path, env, algo, config, state, history: History, wall: f
                                 for a in range(n_areas)},
         "dropped": {f.name: [int(x) for x in h[f.name][:, -1]] for f in algo.fields if f.drop},
         "budget_split": split,
+        # Non-finite outcomes stop a run (qdjax.runner.NonFiniteOutcomes): a finished run has none.
+        **({"non_finite": [int(x) for x in h["non_finite"][:, -1]]} if "non_finite" in h else {}),
         **({"exploitation_split": {
             "exploration": [round(float(1 - a.sum() / e), 6) for a, e in zip(h["exploit_assigned"][:, -1], evaluations)],
             **{str(i): [round(float(a[i] / e), 6) for a, e in zip(h["exploit_assigned"][:, -1], evaluations)]

@@ -156,6 +156,26 @@ class Stopped(Exception):
         return 128 + self.signum
 
 
+class NonFiniteOutcomes(RuntimeError):
+    """The task returned NaN or infinite outcomes: qdjax refuses them on every path (ask/tell
+    at `tell`, compiled runs after the chunk that met them), since an archive holding them and
+    the coverage counted from it would be wrong without a sign."""
+
+
+def check_finite(history) -> None:
+    """Raise `NonFiniteOutcomes` when the history counts non-finite outcomes."""
+    if "non_finite" not in history.arrays:
+        return
+    bad = np.asarray(history.final("non_finite"))
+    if bad.max() > 0:
+        first = int(np.argmax(bad > 0))
+        raise NonFiniteOutcomes(
+            f"the task returned {int(bad.sum())} non-finite outcome(s) (a NaN or infinite descriptor or reward; "
+            f"seed slot {first} first) within the {int(history.final('evaluations').max())} evaluations run: qdjax "
+            "refuses them, as ask/tell's tell does; make the task's evaluate return finite values (e.g. clip or "
+            "replace them) and run again")
+
+
 class Interrupts:
     """SIGINT and SIGTERM while a run is on: while `compiling`, print `compile_message` and exit
     at once (nothing to save yet); otherwise remember the signal (`received`) for the run loop
@@ -344,7 +364,9 @@ class Runner:
         self.compile()
         init, metrics, _ = self._compiled
         state = init(self.keys())
-        return state, History.from_metrics(self.history_of(metrics(state)))
+        history = History.from_metrics(self.history_of(metrics(state)))
+        check_finite(history)
+        return state, history
 
     def next_chunk(self, remaining: int, last: tuple[int, float] | None) -> int:
         """Steps of the next chunk: chunk_steps, or fewer so that it lasts about chunk_seconds at
@@ -372,6 +394,7 @@ class Runner:
             t = time.perf_counter()
             new_state, metrics = chunk(state, self._n_active(n))
             history = history.extend(self.history_of(metrics), n)  # (on the host: the chunk has ended)
+            check_finite(history)
             last = (n, time.perf_counter() - t)
             state = new_state
             self.latest = (state, history)

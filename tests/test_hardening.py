@@ -341,3 +341,47 @@ def test_ctrl_c_in_the_first_seconds_is_one_clean_line(tmp_path, delay):
     assert leftovers == []
     if "nothing was written" in err:
         assert not out.exists() or not [p for p in out.iterdir() if p.name != qdjax.run.LOCK_FILE]
+
+
+def _nan_plane(bad_from: int):
+    """A 2-D task: genomes whose first gene exceeds `bad_from` return NaN descriptors, second gene an infinite reward."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from qdjax import Outcome
+
+    @dataclasses.dataclass(frozen=True)
+    class NaNPlane:
+        genome_size: int = 2
+        descriptor_low: tuple = (-5.0, -5.0)
+        descriptor_high: tuple = (5.0, 5.0)
+        n_areas: int = 1
+
+        def evaluate(self, genomes, key=None):
+            n = genomes.shape[0]
+            bad = genomes[:, 0] > bad_from
+            d = jnp.where(bad[:, None], jnp.nan, genomes)
+            return Outcome(descriptor=d, reward=jnp.where(genomes[:, 1] > bad_from, jnp.inf, 0.0),
+                           area=-jnp.ones(n, jnp.int32))
+
+    return NaNPlane()
+
+
+def test_non_finite_outcomes_are_counted_and_refused_on_every_path():
+    """Issue #33 item 2: the policy is refuse, on every path. The pure step counts them in its
+    metrics (`non_finite`); run_search (hence qdjax run and experiment) stops with one error
+    naming them; a finite task counts 0."""
+    import jax
+
+    import qdjax
+    from qdjax.runner import NonFiniteOutcomes
+
+    ns = qdjax.make("ns", _nan_plane(1.5), 400, generation={"population": 20})
+    _, metrics = jax.jit(ns.step)(jax.jit(ns.init)(jax.random.key(0)))
+    assert int(metrics.non_finite) > 0  # N(0, 1) genes above 1.5: a few per generation
+    fine = qdjax.make("ns", _nan_plane(100.0), 400, generation={"population": 20})
+    _, metrics = jax.jit(fine.step)(jax.jit(fine.init)(jax.random.key(0)))
+    assert int(metrics.non_finite) == 0
+    with pytest.raises(NonFiniteOutcomes, match=r"returned \d+ non-finite outcome\(s\).*refuses them"):
+        qdjax.run.run_search(ns, [0, 1])
