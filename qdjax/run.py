@@ -73,12 +73,37 @@ def check_seeds(seeds: Sequence[int]) -> list[int]:
     return seeds
 
 
+FOLDER_STATES = {
+    "finished": "a finished run (summary.json)",
+    "resumable": f"an unfinished run with its checkpoint ({CHECKPOINT})",
+    "unstarted": "a run stopped before its first checkpoint (config.json only)",
+    "other": "files that are not a qdjax run's",
+    "empty": "nothing",
+}
+
+
+def folder_state(out: Path) -> str:
+    """What a non-empty run folder holds: a key of FOLDER_STATES."""
+    if (out / "summary.json").exists():
+        return "finished"
+    if (out / CHECKPOINT).exists():
+        return "resumable"
+    if (out / "config.json").exists():
+        return "unstarted"
+    return "other" if any(p.name != LOCK_FILE for p in out.iterdir()) else "empty"
+
+
 def check_out_dir(out: Path, overwrite: bool, resume: bool) -> None:
     """The folder can take this run; nothing on disk changes."""
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a folder")
     if out.exists() and any(p.name != LOCK_FILE for p in out.iterdir()) and not (overwrite or resume):
-        raise ValueError(f"--out {out} exists and is not empty; pass --overwrite to replace it or --resume to continue it")
+        held = folder_state(out)
+        choice = {"finished": "--overwrite replaces it (--resume would recompute nothing)",
+                  "resumable": "--resume continues it bitwise, --overwrite starts it again",
+                  "unstarted": "--overwrite starts it again (--resume has nothing to continue)",
+                  "other": "--overwrite replaces the run files only, keeping the others"}[held]
+        raise ValueError(f"--out {out} exists and is not empty: it holds {FOLDER_STATES[held]}; {choice}")
     existing = out
     while not existing.exists():
         existing = existing.parent
@@ -264,7 +289,9 @@ def plan_run(
             plan.finished = {**qio.read_json(out / "summary.json"), "already_finished": True}
             return plan
         if not (out / CHECKPOINT).exists():
-            raise ValueError(f"--resume: nothing to resume in {out} (no {CHECKPOINT}); run without --resume")
+            what = FOLDER_STATES[folder_state(out)]
+            raise ValueError(f"--resume: nothing to resume in {out}: it holds {what}, and no {CHECKPOINT}; "
+                             "start the run with --overwrite instead (or a new --out)")
         plan.resumed = checkpoint.load(out / CHECKPOINT, plan.runner.state_shapes(), config, qdjax.__version__)
     return plan
 

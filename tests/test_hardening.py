@@ -385,3 +385,21 @@ def test_non_finite_outcomes_are_counted_and_refused_on_every_path():
     assert int(metrics.non_finite) == 0
     with pytest.raises(NonFiniteOutcomes, match=r"returned \d+ non-finite outcome\(s\).*refuses them"):
         qdjax.run.run_search(ns, [0, 1])
+
+
+def test_after_a_kill_before_the_first_checkpoint_both_answers_agree(capsys, tmp_path):
+    """Issue #33 item 4: a folder holding config.json only (a run killed before its first
+    checkpoint) gets the same advice with and without --resume: what it holds, and --overwrite."""
+    out = tmp_path / "run"
+    code, _, _ = run_cli(capsys, "run", "ns", "point2d", "--out", out, *POINT, "--no-plots")
+    assert code == 0
+    for f in out.iterdir():  # what a kill before the first checkpoint leaves
+        if f.name != "config.json":
+            f.unlink()
+    answers = []
+    for extra in ([], ["--resume"]):
+        code, _, err = run_cli(capsys, "run", "ns", "point2d", "--out", out, *POINT, *extra)
+        one_line_error(code, err)
+        assert "a run stopped before its first checkpoint (config.json only)" in err and "--overwrite" in err
+        answers.append(err)
+    assert "--resume continues" not in answers[0] and "start the run with --overwrite" in answers[1]
