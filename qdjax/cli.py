@@ -236,9 +236,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"qdjax: {e}; checkpoint saved in {where}checkpoint.npz: continue with the same command and "
               "--resume", file=sys.stderr)
         return e.exit_code
-    except OSError as e:  # a full disk, a folder removed under the run
-        print(f"qdjax: error: {e}", file=sys.stderr)
-        return 2
+    except OSError as e:  # a full disk, a lost permission, a folder removed under the run: not bad arguments
+        print(f"qdjax: error: the run could not write its files ({e}); every file it wrote is whole (they are "
+              "written atomically): fix the folder, then continue with --resume", file=sys.stderr)
+        return 1
     finally:
         guard.__exit__()
     if summary.get("already_finished"):

@@ -82,6 +82,27 @@ FOLDER_STATES = {
 }
 
 
+def check_metrics_file(out: Path, summary: dict[str, Any]) -> None:
+    """A finished run's metrics.csv ends, for every seed, at the evaluations its summary.json
+    gives: a file cut short (a copy interrupted, a disk full elsewhere) is a ValueError naming it."""
+    import csv
+
+    path = out / "metrics.csv"
+    last: dict[str, str] = {}
+    try:
+        with open(path, newline="") as f:
+            for row in csv.DictReader(f):
+                last[row.get("seed")] = row.get("evaluations")
+    except (OSError, csv.Error, UnicodeDecodeError) as e:
+        raise ValueError(f"{path} cannot be read ({e}); the run's other files are intact: restore it, or run "
+                         "again with --overwrite") from None
+    for seed, evaluations in zip(summary.get("seeds", []), summary.get("evaluations", [])):
+        got = last.get(str(seed))
+        if got is None or not got.isdigit() or int(got) != int(evaluations):
+            raise ValueError(f"{path} is truncated: seed {seed}'s rows end at {got or 'no row'} evaluations, "
+                             f"summary.json says {evaluations}; restore it, or run again with --overwrite")
+
+
 def folder_state(out: Path) -> str:
     """What a non-empty run folder holds: a key of FOLDER_STATES."""
     if (out / "summary.json").exists():
@@ -287,6 +308,7 @@ def plan_run(
                                  "asked now); resume with the same settings, use a new --out, or --overwrite")
         if (out / "summary.json").exists() and previous.exists():
             plan.finished = {**qio.read_json(out / "summary.json"), "already_finished": True}
+            check_metrics_file(out, plan.finished)
             return plan
         if not (out / CHECKPOINT).exists():
             what = FOLDER_STATES[folder_state(out)]

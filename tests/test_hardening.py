@@ -403,3 +403,30 @@ def test_after_a_kill_before_the_first_checkpoint_both_answers_agree(capsys, tmp
         assert "a run stopped before its first checkpoint (config.json only)" in err and "--overwrite" in err
         answers.append(err)
     assert "--resume continues" not in answers[0] and "start the run with --overwrite" in answers[1]
+
+
+def test_a_truncated_metrics_file_of_a_finished_run_is_named(capsys, run_copy):
+    """Issue #33 item 5: --resume of a finished run whose metrics.csv was cut short says so."""
+    lines = (run_copy / "metrics.csv").read_text().splitlines(keepends=True)
+    (run_copy / "metrics.csv").write_text("".join(lines[: len(lines) // 2]))
+    code, _, err = run_cli(capsys, "run", "ns", "point2d", "--seeds", "2", "--out", run_copy, *POINT, "--resume")
+    one_line_error(code, err)
+    assert "metrics.csv is truncated: seed" in err
+
+
+def test_a_write_that_fails_mid_run_is_exit_code_1(capsys, tmp_path, monkeypatch):
+    """Issue #33 item 5: a run that loses its folder's write permission (here: the summary's
+    write fails) ends with rc 1 and one line, not rc 2, which means bad arguments."""
+    from qdjax import io as qio
+
+    real = qio.write_json
+
+    def failing(path, obj):
+        if Path(path).name == "summary.json":
+            raise PermissionError(13, "Permission denied", str(path))
+        real(path, obj)
+
+    monkeypatch.setattr(qio, "write_json", failing)
+    code, _, err = run_cli(capsys, "run", "ns", "point2d", "--out", tmp_path / "run", *POINT)
+    assert code == 1 and "could not write its files" in err and "Permission denied" in err
+    assert len(err.strip().splitlines()) == 1
