@@ -233,8 +233,11 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except runner.Stopped as e:
         where = f"{args.out}/<cell>/" if args.command == "experiment" else f"{args.out}/"
-        print(f"qdjax: {e}; checkpoint saved in {where}checkpoint.npz: continue with the same command and "
-              "--resume", file=sys.stderr)
+        if e.abandoned and not e.evaluations:
+            print(f"qdjax: {e}; there was no checkpoint yet: start again with --overwrite", file=sys.stderr)
+        else:
+            print(f"qdjax: {e}; checkpoint {'kept' if e.abandoned else 'saved'} in {where}checkpoint.npz: continue "
+                  "with the same command and --resume", file=sys.stderr)
         return e.exit_code
     except OSError as e:  # a full disk, a lost permission, a folder removed under the run: not bad arguments
         print(f"qdjax: error: the run could not write its files ({e}); every file it wrote is whole (they are "

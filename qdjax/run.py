@@ -40,6 +40,7 @@ from qdjax.config import fail
 from qdjax.progressbar import CompileReport, ProgressBar
 from qdjax.results import CHECKPOINT, write_results
 from qdjax.runner import (  # noqa: F401
+    ChunkAbandoned,
     History,
     Interrupts,
     Runner,
@@ -234,6 +235,14 @@ def check_memory(algo, n_seeds: int, n_devices: int = 1) -> None:
                          "lower --budget or --seeds")
 
 
+def checkpoint_evaluations(path: Path) -> int:
+    """The evaluations per seed a checkpoint holds (0 when there is none)."""
+    if not path.exists():
+        return 0
+    with np.load(path) as c:
+        return int(c["history/evaluations"][:, -1].min()) if "history/evaluations" in c.files else 0
+
+
 def first_difference(a: Any, b: Any, where: str = "") -> tuple[str, Any, Any]:
     """(dotted path, a's value, b's value) of the first place two JSON values differ."""
     if isinstance(a, dict) and isinstance(b, dict):
@@ -405,6 +414,9 @@ def _execute(plan: Plan, progress: bool, checkpoint_seconds: float, plots: bool)
         except KeyboardInterrupt:  # a handler of the caller's raised it: keep what is done
             save(*runner.latest)
             raise
+        except ChunkAbandoned:  # the checkpoint on disk (if any) stays what a resume continues from
+            saved = checkpoint_evaluations(out / CHECKPOINT)
+            raise Stopped(stop.received, saved, abandoned=True) from None
         finally:
             bar.close()
         if stop.received is not None and not runner.finished(history):

@@ -144,16 +144,43 @@ def _real_rows(x, n: int):
     return jax.random.wrap_key_data(rows, impl=jax.random.key_impl(x)) if is_key else rows
 
 
-class Stopped(Exception):
-    """A run stopped by a signal at a chunk boundary (the caller has checkpointed)."""
+#: After a signal, how long a chunk in flight may go on before the run leaves it: a chunk that
+#: trains an autoencoder can last minutes, longer than a cluster's grace period.
+ABANDON_SECONDS = 30.0
 
-    def __init__(self, signum: int, evaluations: int):
-        self.signum, self.evaluations = signum, evaluations
-        super().__init__(f"stopped by {signal.Signals(signum).name} at {evaluations} evaluations")
+
+class ChunkAbandoned(Exception):
+    """A signal arrived and the chunk in flight did not end within ABANDON_SECONDS."""
+
+
+class Stopped(Exception):
+    """A run stopped by a signal at a chunk boundary (the caller has checkpointed), or leaving a
+    chunk in flight (`abandoned`: the last checkpoint on disk is what a resume continues from)."""
+
+    def __init__(self, signum: int, evaluations: int, abandoned: bool = False):
+        self.signum, self.evaluations, self.abandoned = signum, evaluations, abandoned
+        how = (f"the chunk in flight did not end within {ABANDON_SECONDS:g} s of the signal and was left; the last "
+               f"checkpoint ({evaluations} evaluations) is kept" if abandoned else f"at {evaluations} evaluations")
+        super().__init__(f"stopped by {signal.Signals(signum).name}: {how}" if abandoned
+                         else f"stopped by {signal.Signals(signum).name} {how}")
 
     @property
     def exit_code(self) -> int:
         return 128 + self.signum
+
+
+def wait_ready(tree, should_stop: Callable[[], bool], grace: float = ABANDON_SECONDS) -> None:
+    """Wait for a dispatched computation's outputs; raise `ChunkAbandoned` once `should_stop()`
+    has been true for `grace` seconds while they are not ready."""
+    leaves = [x for x in jax.tree.leaves(tree) if hasattr(x, "is_ready")]
+    since, pause = None, 0.001
+    while not all(x.is_ready() for x in leaves):
+        if should_stop():
+            since = time.monotonic() if since is None else since
+            if time.monotonic() - since > grace:
+                raise ChunkAbandoned()
+        time.sleep(pause)
+        pause = min(0.05, pause * 2)
 
 
 class NonFiniteOutcomes(RuntimeError):
@@ -393,6 +420,8 @@ class Runner:
             n = self.next_chunk(self.algo.n_steps - history.steps, last)
             t = time.perf_counter()
             new_state, metrics = chunk(state, self._n_active(n))
+            if should_stop is not None:  # dispatched, not finished: a signal need not wait for the end
+                wait_ready(metrics, should_stop)
             history = history.extend(self.history_of(metrics), n)  # (on the host: the chunk has ended)
             check_finite(history)
             last = (n, time.perf_counter() - t)

@@ -97,7 +97,7 @@ def test_non_empty_out_is_refused_without_overwrite(capsys, tmp_path, no_compile
     out.mkdir()
     (out / "notes.txt").write_text("precious")
     code, _, err = run_cli(capsys, "run", "ns", "hardmaze", "--budget", "1000", "--out", str(out))
-    assert code == 2 and "is not empty; pass --overwrite" in err
+    assert code == 2 and "is not empty: it holds files that are not a qdjax run's; --overwrite replaces the run files only" in err
     assert (out / "notes.txt").read_text() == "precious"
 
 

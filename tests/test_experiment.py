@@ -30,7 +30,7 @@ CELLS = ["ns__point2d", "rs__point2d"]
 REPORT_FILES = ["experiment.json", "report.json", "report.md", "point2d_curves.png", "point2d_archives.png",
                 "point2d_time_coverage.png"]
 # Per cell: what differs between two runs of the same seeds (time, and where it ran).
-PLACE = ("wall_seconds", "compile_seconds", "device", "n_devices", "process_index")
+PLACE = ("wall_seconds", "compile_seconds", "device", "n_devices", "process_index", "commit")
 
 
 def write_spec(folder: Path, text: str = SPEC, name: str = "spec.toml") -> Path:

@@ -430,3 +430,28 @@ def test_a_write_that_fails_mid_run_is_exit_code_1(capsys, tmp_path, monkeypatch
     code, _, err = run_cli(capsys, "run", "ns", "point2d", "--out", tmp_path / "run", *POINT)
     assert code == 1 and "could not write its files" in err and "Permission denied" in err
     assert len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.slow  # a STAX compile (about a minute on 2 cores) and the 30 s bound
+def test_sigterm_during_an_autoencoder_training_exits_within_the_bound(tmp_path):
+    """Issue #33 item 8, with a learned-space algorithm: STAX's chunk (exploration, then an
+    autoencoder training of 3,000 epochs here) outlasts any cluster's grace period. SIGTERM in
+    the middle of it exits within ABANDON_SECONDS (plus a margin), in one line saying what was
+    kept, instead of waiting for the chunk's end."""
+    from qdjax import runner
+
+    out, log = tmp_path / "run", tmp_path / "stderr.txt"
+    env = {**os.environ, "PYTHONPATH": str(REPO), "JAX_PLATFORMS": "cpu"}
+    args = ["run", "stax", "point2d", "--budget", "4000", "--out", out, "--set", "descriptor.epochs=3000",
+            "--set", "descriptor.validation=0", "--chunk", "1", "--no-plots"]
+    proc = subprocess.Popen([sys.executable, "-m", "qdjax._entry", *map(str, args)], env=env,
+                            stderr=open(log, "w"), stdout=subprocess.DEVNULL)
+    assert _wait_for(lambda: ": done in" in log.read_text(), 600), log.read_text()  # compiled: running
+    time.sleep(20.0)  # past the init, inside the first chunk, which trains for 3000 epochs
+    sent = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    code = proc.wait(runner.ABANDON_SECONDS + 60)
+    assert code == 128 + signal.SIGTERM, log.read_text()
+    assert time.monotonic() - sent < runner.ABANDON_SECONDS + 30
+    text = log.read_text()
+    assert "Traceback" not in text and "did not end within" in text and "start again with --overwrite" in text, text
