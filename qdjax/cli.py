@@ -12,6 +12,7 @@ all of them; see `qdjax.runner`).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 import envs
@@ -238,6 +239,10 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(f"qdjax: {e}; checkpoint {'kept' if e.abandoned else 'saved'} in {where}checkpoint.npz: continue "
                   "with the same command and --resume", file=sys.stderr)
+        if e.abandoned:  # the chunk still computes in a worker thread: leave without waiting for it
+            sys.stderr.flush()
+            sys.stdout.flush()
+            os._exit(e.exit_code)
         return e.exit_code
     except OSError as e:  # a full disk, a lost permission, a folder removed under the run: not bad arguments
         print(f"qdjax: error: the run could not write its files ({e}); every file it wrote is whole (they are "

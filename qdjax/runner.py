@@ -169,18 +169,20 @@ class Stopped(Exception):
         return 128 + self.signum
 
 
-def wait_ready(tree, should_stop: Callable[[], bool], grace: float = ABANDON_SECONDS) -> None:
-    """Wait for a dispatched computation's outputs; raise `ChunkAbandoned` once `should_stop()`
-    has been true for `grace` seconds while they are not ready."""
-    leaves = [x for x in jax.tree.leaves(tree) if hasattr(x, "is_ready")]
-    since, pause = None, 0.001
-    while not all(x.is_ready() for x in leaves):
+def run_watched(work: Callable, should_stop: Callable[[], bool], grace: float = ABANDON_SECONDS):
+    """`work()` (a chunk, run to completion) in a worker thread while the main thread takes
+    signals: raise `ChunkAbandoned` once `should_stop()` has been true for `grace` seconds before
+    it ends. (A CPU backend may run a computation inside the dispatching call, so the wait cannot
+    rely on asynchronous dispatch.)"""
+    since = [None]
+
+    def on_wait(_):
         if should_stop():
-            since = time.monotonic() if since is None else since
-            if time.monotonic() - since > grace:
+            since[0] = time.monotonic() if since[0] is None else since[0]
+            if time.monotonic() - since[0] > grace:
                 raise ChunkAbandoned()
-        time.sleep(pause)
-        pause = min(0.05, pause * 2)
+
+    return _in_thread(work, on_wait, tick=0.05)
 
 
 class NonFiniteOutcomes(RuntimeError):
@@ -419,9 +421,11 @@ class Runner:
                 break
             n = self.next_chunk(self.algo.n_steps - history.steps, last)
             t = time.perf_counter()
-            new_state, metrics = chunk(state, self._n_active(n))
-            if should_stop is not None:  # dispatched, not finished: a signal need not wait for the end
-                wait_ready(metrics, should_stop)
+            if should_stop is None:
+                new_state, metrics = chunk(state, self._n_active(n))
+            else:  # a signal need not wait for a long chunk's end
+                new_state, metrics = run_watched(lambda: jax.block_until_ready(chunk(state, self._n_active(n))),
+                                                 should_stop)
             history = history.extend(self.history_of(metrics), n)  # (on the host: the chunk has ended)
             check_finite(history)
             last = (n, time.perf_counter() - t)
