@@ -1,7 +1,7 @@
 # Two entry points, each creating its own virtual environment on first use:
 #   make demo   run Novelty Search on HardMaze (2 seeds, 20,000 evaluations each) on the CPU
 #   make demo-stax   a short STAX run on Curling (10,000 evaluations; about 6 minutes on 2 cores)
-#   make test   the test suite without the tests marked slow (about 10 minutes on 2 cores from a fresh clone, install included)
+#   make test   the test suite without the tests marked slow (about 11 minutes on 2 cores from a fresh clone, install included)
 #   make test-slow   the slow tests: multi-seed searches, the table envs through the CLI, learned fingerprints
 #   make all-tests   make test and make test-slow
 PYTHON ?= python3
