@@ -16,7 +16,7 @@ ground-truth descriptor is the final position / 600.
 World model. By default the code's: libfastsim's pixel collision (a 3-px disk around the robot's
 pixel) and pixel lasers on the 200x200 rasterisation of the fitted walls (`collision="pixel"`,
 `lasers="pixel"`). On the 1,000 random genomes the authors' env rolled out
-(../shared/data/original_outcomes), 94.6 % of final positions lie within one 50x50 grid cell of
+(the authors' outcomes of fixed random genomes), 94.6 % of final positions lie within one 50x50 grid cell of
 theirs (energy distance 1.5e-5; the original bitmap itself would give 96.4 %). The exact
 geometry of the fitted walls (`collision="disk"`, `lasers="exact"`, the earlier model) gives
 78.3 % (energy distance 1.8e-4) and is about twice as fast on CPU. Frames draw the robot as the

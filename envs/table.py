@@ -36,7 +36,7 @@ Two arms (`TableParams.arm`):
   joints with limits and torque-limited motors, solved as Box2D v2.3 does (warm-started sequential
   impulses, velocity iterations joints first, then position iterations with Box2D's stopping
   rule per island, then the ball's time of impact). Measured on the 1,000 reference genomes
-  (../shared/data/original_outcomes/curling.npz), with the authors' 100 / 100 iterations: energy
+  (the authors' outcomes of fixed genomes), with the authors' 100 / 100 iterations: energy
   distance 0.0010 (permutation p = 0.51; the kinematic default 0.018, p = 0.005), 76 % of the
   genomes within 0.05 of the original (67 %); but 19 % of the balls end on the left wall against
   the original's 34 % (the kinematic default 31 %): many leave it slowly after a late knock. It

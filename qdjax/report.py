@@ -127,12 +127,6 @@ def curves(folder: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def coverage_curves(folder: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(mean evaluations (T,), coverage (seeds, T)) along the run, from metrics.csv."""
-    c = curves(folder)
-    return c["evaluations"], c["coverage"]
-
-
 def _pm(x: dict[str, float] | None, digits: int) -> str:
     return "–" if x is None else f"{x['mean']:.{digits}f} ± {x['std']:.{digits}f}"
 

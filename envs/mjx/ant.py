@@ -50,7 +50,7 @@ benelot/pybullet-gym). The facts and where they come from:
   controller's genes (`variation.genes=controller`). A zero period gives 0.
 - Episode: `episode_length` 300 (scripts/parameters.py; the thesis text says 500). It ends
   before when abs(x) or abs(y) of the mean position of the robot's parts >= 3 (the TAXONS
-  code's bound, ../shared/AUDIT.md), or when the torso's z < `torso_min_z`: pybullet-gym's
+  code's bound, the fidelity audit), or when the torso's z < `torso_min_z`: pybullet-gym's
   alive test is `state[0] + initial_z > 0.26` (ant_env / walker_base_env), and the MuJoCo-style
   Ant's state[0] is the torso's z itself (not z - initial_z as in roboschool's), initial_z its
   start height 0.75; so the code ends an episode at z < -0.49, which a torso on the floor never
@@ -65,7 +65,7 @@ benelot/pybullet-gym). The facts and where they come from:
   none for this environment (reward_centers of shape (0, 2)); SERENE and its relatives, whose
   emitters need rewards, refuse it (qdjax.elitist).
 - Frame: pybullet-gym renders with a 60 deg field of view (env_bases.py); TAXONS' camera looks
-  straight down from 8 m (../shared/AUDIT.md), centred on the origin, so a 64x64 frame spans the
+  straight down from 8 m (the fidelity audit), centred on the origin, so a 64x64 frame spans the
   floor's 2 x 8 tan 30 deg = 9.24 m square (1 px = 0.144 m), y up. White floor; the ant a disk of
   radius 0.65 m (torso, hip links and thighs; the shins left out) in pybullet-gym's ant colour
   (0.2, 0.3, 0.4) with a black dot towards its heading (the torso's x axis), both placed and

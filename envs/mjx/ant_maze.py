@@ -1,7 +1,7 @@
 """Robotic ant maze (SERENE): a MuJoCo ant walks a walled maze towards two goal areas, on MJX.
 
 This module owns the model (our own MJCF of the authors' `ant_obstaclesbig2.xml` from the facts
-in ../shared/AUDIT.md and SPEC §3: RK4, dt 0.005, 5 physics steps per env step; gym's ant with a
+in the fidelity audit and SPEC §3: RK4, dt 0.005, 5 physics steps per env step; gym's ant with a
 sphere torso r 0.25, since MJX has no ellipsoid-box collision, and a head sphere r 0.25 at
 (0.4, 0, 0.25); explicit masses, 41.45 kg in all, torso + head 14.91 kg split by the original's
 densities 5 and 0.01 (the head weighs 0.03 kg, AUDIT #32), the legs sharing the rest in

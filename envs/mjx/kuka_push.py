@@ -5,7 +5,7 @@ via-point controller, the end rule, the descriptor and the frame. Sources: GPaol
 envs/kuka_push.py and kuka_no_tray.py (the authors' env), pybullet_envs kuka.py and kukaGymEnv.py
 (which they subclass), pybullet_data kuka_iiwa/kuka_with_gripper2.sdf (the arm they load),
 kuka_iiwa/model.urdf (the same arm as a joint chain) and table/table.urdf, their
-assets/cube_small.urdf; the thesis' TAXONS chapter; ../shared/AUDIT.md "Facts for what is not
+assets/cube_small.urdf; the thesis' TAXONS chapter; the fidelity audit "Facts for what is not
 built yet".
 
 Facts, with their source:
